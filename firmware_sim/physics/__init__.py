@@ -1,0 +1,1 @@
+"""Plant physics of the bench twin: DAC, amplifier, hysteresis, relaxation, mechanics, sensor, ADC."""

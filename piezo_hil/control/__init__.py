@@ -1,0 +1,1 @@
+"""Controllers: pure objects stepped with (measurement, reference, dt)."""

@@ -1,0 +1,1 @@
+"""Hardware abstraction layer: the Bridge interface and its backends, opened by URL."""

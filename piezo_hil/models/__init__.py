@@ -1,0 +1,1 @@
+"""Hysteresis models: the extended Dahl model of thesis chapter 2."""

@@ -1,0 +1,1 @@
+"""Wire protocol of the bridge (docs/protocol.md): framing and message codecs."""

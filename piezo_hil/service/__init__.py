@@ -1,0 +1,1 @@
+"""The long-running controller service and its local API."""

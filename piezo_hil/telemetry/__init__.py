@@ -1,0 +1,1 @@
+"""Telemetry: one publisher, MCAP and Rerun sinks, replay and reports."""
