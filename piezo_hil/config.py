@@ -423,7 +423,8 @@ def _leaf_keys(tree: Mapping[str, Any], prefix: str = "") -> list[str]:
     return out
 
 
-def load_config(path: str | Path | None = None, overrides: Mapping[str, Any] | None = None) -> Config:
+def load_config(path: str | Path | None = None, overrides: Mapping[str, Any] | None = None, *,
+                override_source: str = "override") -> Config:
     """Read `path` (TOML; None: the defaults) and apply dotted-key `overrides`, then validate.
 
     Raises ConfigError naming the key, its source and the allowed values.
@@ -443,7 +444,7 @@ def load_config(path: str | Path | None = None, overrides: Mapping[str, Any] | N
         sources = {k: str(p) for k in _leaf_keys(tree)}
     for key, value in (overrides or {}).items():
         _set_dotted(tree, key, value)
-        sources[key] = "override"
+        sources[key] = override_source
     cfg: Config = _build(Config, tree, "", sources)
     _resolve(cfg)
     _check(cfg, sources)
@@ -546,8 +547,11 @@ LIVE_KEYS = ("controller.k", "controller.epsilon", "controller.d_max", "controll
              "trajectory.amplitude_um", "trajectory.frequency_hz", "trajectory.offset_um")
 
 
-def validate_live(cfg: Config, changes: Mapping[str, Any]) -> dict[str, Any]:
+def validate_live(cfg: Config, changes: Mapping[str, Any], reference: Config | None = None) -> dict[str, Any]:
     """Check a live change of gains or trajectory against the configured bounds.
+
+    `cfg` is the configuration in force now; Γ ratios are taken against `reference` (the
+    configuration the job started with; default `cfg`) so repeated changes cannot ratchet.
 
     Returns the normalised changes; raises ConfigError naming the key and the allowed range.
     Nothing is applied when any key is refused.
@@ -574,7 +578,7 @@ def validate_live(cfg: Config, changes: Mapping[str, Any]) -> dict[str, Any]:
                                   f"[{_num(lo)}, {_num(hi)}] (controller.live_bounds.{name})")
             out[key] = v
     if "controller.gamma" in changes:
-        g0, g = cfg.controller.gamma or [], c.gamma or []
+        g0, g = (reference or cfg).controller.gamma or [], c.gamma or []
         if len(g) != len(g0):
             raise ConfigError(f"live change 'controller.gamma': needs {len(g0)} entries, got {len(g)}")
         lo, hi = b.gamma_scale

@@ -263,6 +263,12 @@ def default_registry() -> JobRegistry:
     return reg
 
 
+def default_recorder_factory(name: str, config: Config, bridge: Any) -> Any:
+    """The recorder of one job step. Wiring point for the telemetry publisher
+    (MCAP/Rerun sinks from config.recording); until then runs are not recorded."""
+    return NullRecorder()
+
+
 # --- running ---------------------------------------------------------------------------------
 @dataclass
 class JobOutcome:
@@ -339,7 +345,8 @@ def run_job(registry: JobRegistry, name: str, *, config: Config, bridge: Any | N
             outcome.status, outcome.error, outcome.error_type, outcome.exc = "stopped", str(exc), "JobStopped", exc
         except KeyboardInterrupt as exc:
             stop.set()
-            outcome.status, outcome.error, outcome.error_type = "stopped", f"{spec.name}: interrupted", "Interrupted"
+            kind = "Interrupted" if type(exc) is KeyboardInterrupt else type(exc).__name__
+            outcome.status, outcome.error, outcome.error_type = "stopped", f"{spec.name}: {kind.lower()}", kind
             outcome.exc = exc
         except Exception as exc:  # noqa: BLE001 — reported in the outcome, cleanup below
             outcome.status, outcome.error, outcome.error_type, outcome.exc = "failed", str(exc) or repr(exc), \
