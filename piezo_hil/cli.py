@@ -26,7 +26,7 @@ from piezo_hil.config import (CONTROLLER_TYPES, PROFILES, RERUN_MODES, TRAJECTOR
 from piezo_hil.errors import (BridgeConnectionError, BridgeTimeoutError, ConfigError, DataError, FaultError,
                               LifecycleError, PiezoHilError, ProtocolError, TrajectoryError)
 from piezo_hil.jobs import (JobOutcome, JobRegistry, NotAvailable, RecorderFactory, UnknownJob,
-                            default_recorder_factory, default_registry, run_job)
+                            default_recorder_factory, default_registry, disarm_quietly, run_job)
 from piezo_hil.progress import NullProgress, TerminalProgress
 
 PROG = "piezo-hil"
@@ -376,6 +376,7 @@ class _App:
         finally:
             _restore_sigterm(old)
             if bridge is not None:
+                disarm_quietly(bridge, lambda m: print(f"{PROG}: warning: {m}", file=self.err))
                 try:
                     bridge.close()
                 except Exception as exc:  # noqa: BLE001 — report, but keep the job's own outcome

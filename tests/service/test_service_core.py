@@ -158,7 +158,7 @@ def test_live_gain_change_inside_bounds_is_applied_outside_refused(svc: Harness)
     with pytest.raises(ServiceRefused) as ei:
         a.live({"controller.k": 8000})                       # nothing running
     assert ei.value.status == 409
-    job = a.start("track", args={"steps": 4000, "step_s": 0.001})
+    job = a.start("track", args={"steps": 3000, "step_s": 0.001})
     svc.wait_progress(a, job["job_id"], 0.01)
     r = a.live({"controller.k": 8000})
     assert r["applied"] == {"controller.k": 8000.0}
