@@ -194,3 +194,10 @@ def test_signal_mid_job_disarms_and_closes(sig: int, code: int, tmp_path: Path) 
     names = [e.get("bridge") or e.get("rec_event") or ("rec_close" if "rec_close" in e else "?") for e in events]
     assert names[0] == "arm" and "disarm(armed=True)" in names and names[-1] == "close"
     assert names.index("disarm(armed=True)") < names.index("rec_close")
+
+
+def test_every_config_key_is_in_the_docs() -> None:
+    from piezo_hil.config import describe_keys
+    doc = (ROOT / "docs" / "cli.md").read_text()
+    missing = [k for k, _d, _t in describe_keys() if f"| `{k}` |" not in doc]
+    assert missing == []
