@@ -136,7 +136,9 @@ def _common_options() -> argparse.ArgumentParser:
                    help="live Rerun view: off, spawn, connect[:URL], save:PATH (sets recording.rerun/_target)")
     o = p.add_argument_group("output and service")
     o.add_argument("--service", metavar="URL", help="run through a running `piezo-hil serve` at URL "
-                                                   "(e.g. http://127.0.0.1:8765) instead of opening the bridge")
+                                                   "(e.g. http://127.0.0.1:8765; 'auto': the one whose "
+                                                   "service.json is in service.state_dir) instead of "
+                                                   "opening the bridge")
     o.add_argument("--token-file", metavar="FILE", help="the service's token file (default: "
                                                        "<service.state_dir>/token, or $PIEZO_HIL_TOKEN)")
     o.add_argument("--client-name", metavar="NAME", default=f"{PROG}-{os.getpid()}",
@@ -402,15 +404,18 @@ class _App:
                              recorder_factory=self.recorder_factory, err=self.err)
 
     def client(self) -> Any:
-        from piezo_hil.service.client import ServiceClient, read_token
+        from piezo_hil.service.client import ServiceClient, discover_url, read_token
         a = self.args
         if not a.service:
             raise UsageError("client commands need --service URL (the address `piezo-hil serve` printed)")
         if a.config:
             raise UsageError("--config is read by the service, not the client; use --set KEY=VALUE instead")
         state_dir = str(_overrides(a).get("service.state_dir", load_config().service.state_dir))
+        url = a.service
+        if url == "auto":
+            url = discover_url(state_dir)
         token = read_token(a.token_file, state_dir)
-        return ServiceClient(a.service, token, client_name=a.client_name)
+        return ServiceClient(url, token, client_name=a.client_name)
 
     def client_job(self, name: str, job_args: dict[str, Any]) -> int:
         from piezo_hil.service.client import follow_job

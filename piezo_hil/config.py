@@ -423,20 +423,29 @@ def _leaf_keys(tree: Mapping[str, Any], prefix: str = "") -> list[str]:
     return out
 
 
+def read_config_text(path: str | Path) -> str:
+    """The text of a configuration file (ConfigError naming the file if it cannot be read)."""
+    p = Path(path)
+    try:
+        return p.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise ConfigError(f"cannot read config file {p}: {exc.strerror or exc}") from None
+
+
 def load_config(path: str | Path | None = None, overrides: Mapping[str, Any] | None = None, *,
-                override_source: str = "override") -> Config:
+                override_source: str = "override", text: str | None = None) -> Config:
     """Read `path` (TOML; None: the defaults) and apply dotted-key `overrides`, then validate.
 
-    Raises ConfigError naming the key, its source and the allowed values.
+    `text`, when given, is used as the file's content instead of reading `path` again (the
+    service reads its file once at start). Raises ConfigError naming the key, its source
+    and the allowed values.
     """
     tree: dict[str, Any] = {}
     sources: dict[str, str] = {}
-    if path is not None:
-        p = Path(path)
-        try:
-            text = p.read_text(encoding="utf-8")
-        except OSError as exc:
-            raise ConfigError(f"cannot read config file {p}: {exc.strerror or exc}") from None
+    if path is not None or text is not None:
+        p = Path(path) if path is not None else Path("<config>")
+        if text is None:
+            text = read_config_text(p)
         try:
             tree = tomllib.loads(text)
         except tomllib.TOMLDecodeError as exc:

@@ -16,7 +16,7 @@ from piezo_hil.errors import ConfigError, PiezoHilError
 from piezo_hil.jobs import NotAvailable, UnknownJob
 from piezo_hil.progress import Progress
 from piezo_hil.service.http import LEASE_HEADER
-from piezo_hil.service.state import TOKEN_FILE
+from piezo_hil.service.state import SERVICE_FILE, TOKEN_FILE
 
 
 class ServiceConnectionError(PiezoHilError):
@@ -45,6 +45,18 @@ def read_token(token_file: str | None, state_dir: str) -> str:
     except OSError as exc:
         raise ConfigError(f"cannot read the service token from {path} ({exc.strerror or exc}); "
                           "give --token-file or set PIEZO_HIL_TOKEN") from None
+
+
+def discover_url(state_dir: str) -> str:
+    """The URL of the service whose service.json is in `state_dir` (for --service auto)."""
+    path = Path(state_dir) / SERVICE_FILE
+    try:
+        return str(json.loads(path.read_text(encoding="utf-8"))["url"])
+    except FileNotFoundError:
+        raise ServiceConnectionError(f"no service is running with state directory {state_dir} "
+                                     f"({path} not found): start `piezo-hil serve`") from None
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise ServiceProtocolError(f"{path} is unreadable: {exc}") from None
 
 
 class ServiceClient:

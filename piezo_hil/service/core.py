@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Mapping
 
-from piezo_hil.config import Config, apply_live, config_to_dict, load_config, validate_live
+from piezo_hil.config import Config, apply_live, config_to_dict, load_config, read_config_text, validate_live
 from piezo_hil.errors import BridgeConnectionError, ConfigError, PiezoHilError
 from piezo_hil.jobs import (JobOutcome, JobRegistry, LiveChannel, RecorderFactory, StageState, disarm_quietly,
                             run_job)
@@ -133,8 +133,9 @@ class Service:
                  overrides: Mapping[str, Any] | None = None, recorder_factory: RecorderFactory | None = None,
                  clock: Callable[[], float] = time.monotonic) -> None:
         self._config_path = config_path
+        self._config_text = read_config_text(config_path) if config_path is not None else None
         self._overrides = dict(overrides or {})
-        self.config = load_config(config_path, self._overrides)
+        self.config = load_config(config_path, self._overrides, text=self._config_text)
         self.registry = registry
         self._bridge_factory = bridge_factory
         self._recorder_factory = recorder_factory
@@ -253,7 +254,7 @@ class Service:
                 raise Busy(f"job '{self._job.name}' ({self._job.id}) is running; stop it first")
             specs = self.registry.resolve(name)           # NotAvailable / UnknownJob
             cfg = load_config(self._config_path, {**self._overrides, **dict(overrides or {})},
-                              override_source="job request")
+                              override_source="job request", text=self._config_text)
             if cfg.bridge.url != self.config.bridge.url:
                 raise ConfigError(f"config key 'bridge.url': this service owns {self.config.bridge.url}; "
                                   "a job cannot switch bridges")

@@ -111,7 +111,11 @@ class ApiHandler(BaseHTTPRequestHandler):
         return scheme.lower() == "bearer" and hmac.compare_digest(token.strip().encode(), self.token.encode())
 
     def _handle(self, method: str) -> None:
-        length = int(self.headers.get("Content-Length") or 0)
+        try:
+            length = int(self.headers.get("Content-Length") or 0)
+        except ValueError:
+            self.close_connection = True
+            return self._error(400, "bad Content-Length", "BadRequest")
         if length > MAX_BODY:
             self.close_connection = True
             return self._error(413, f"request body over {MAX_BODY} bytes", "TooLarge")

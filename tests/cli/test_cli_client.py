@@ -52,6 +52,9 @@ def test_job_through_the_service(running: tuple[ServiceRunner, list[Any]], capsy
     status = json.loads(capsys.readouterr().out)
     assert status["owner"] is None and status["job"] is None and status["last_outcome"]["name"] == "identify"
     assert len(bridges) == 1                                        # one bridge, owned by the service
+    auto = ["client", "jobs", "--service", "auto", "--set", f"service.state_dir={runner.service.store.dir}"]
+    assert main(auto) == 0                                          # found through service.json
+    assert "identify" in capsys.readouterr().out
 
 
 def test_client_errors_have_codes(running: tuple[ServiceRunner, list[Any]], tmp_path: Path,
@@ -75,6 +78,8 @@ def test_client_errors_have_codes(running: tuple[ServiceRunner, list[Any]], tmp_
         port = s.getsockname()[1]
     assert main(["client", "status", "--service", f"http://127.0.0.1:{port}", "--token-file", str(bad)]) == 3
     assert "cannot reach the service" in capsys.readouterr().err
+    assert main(["client", "jobs", "--service", "auto", "--set", f"service.state_dir={tmp_path / 'none'}"]) == 3
+    assert "no service is running" in capsys.readouterr().err
     assert main(_cli(runner, "track", "--config", "x.toml")) == 2
     assert "--config is read by the service" in capsys.readouterr().err
     assert main(_cli(runner, "client", "stop")) == 0

@@ -201,3 +201,15 @@ def test_every_config_key_is_in_the_docs() -> None:
     doc = (ROOT / "docs" / "cli.md").read_text()
     missing = [k for k, _d, _t in describe_keys() if f"| `{k}` |" not in doc]
     assert missing == []
+
+
+def test_serve_fails_fast_without_a_bridge(tmp_path: Path, fakes: ModuleType, capsys: pytest.CaptureFixture) -> None:
+    def refuse(url: str, cfg: Any) -> Any:
+        raise BridgeConnectionError(f"cannot open {url}: connection refused")
+
+    rc, _o, err, _b, _r = _run(["serve", "--state-dir", str(tmp_path / "s"), "--port", "0",
+                                "--bridge", "socket://127.0.0.1:1"], fakes, capsys, factory=refuse)
+    assert rc == 3 and err.strip() == "piezo-hil: error: cannot open socket://127.0.0.1:1: connection refused"
+    assert not (tmp_path / "s" / "token").exists()
+    rc, _o, err, _b, _r = _run(["serve", "--state-dir", str(tmp_path / "s"), "--lease-s", "-1"], fakes, capsys)
+    assert rc == 2 and "'service.lease_s'" in err

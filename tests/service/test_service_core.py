@@ -268,3 +268,16 @@ def test_shutdown_disarms_and_removes_the_token(fakes: ModuleType, tmp_path: Pat
     assert not h.runner.token_path.exists()
     saved = json.loads((tmp_path / "state" / "state.json").read_text())
     assert saved["stage"]["initialised"] is False and saved["last_job"]["status"] == "stopped"
+
+
+def test_the_config_file_is_read_once(fakes: ModuleType, tmp_path: Path) -> None:
+    p = tmp_path / "bench.toml"
+    p.write_text(f'[controller]\nk = 7500\n[service]\nstate_dir = "{tmp_path / "st"}"\nport = 0\n')
+    svc = Service(registry=fakes.registry(), bridge_factory=lambda u, c: fakes.FakeBridge(u), config_path=str(p))
+    p.write_text("[controller]\nk = -1\n")                          # edited under a running service
+    lease = svc.acquire("alice")["lease"]
+    with pytest.raises(ConfigError, match=r"'controller.kk' \(from job request\)"):
+        svc.start(lease, "track", {"controller.kk": 1})
+    started = svc.start(lease, "track", {"trajectory.amplitude_um": 1.0}, {"steps": 10})
+    assert started["config"]["controller"]["k"] == 7500 and started["config"]["trajectory"]["amplitude_um"] == 1.0
+    svc.shutdown("test over")
