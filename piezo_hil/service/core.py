@@ -221,22 +221,36 @@ class Service:
                 self._request_stop(job, f"client '{lease.client}' released the stage")
             return {"released": lease.id}
 
+    def connection_dropped(self, lease_id: str) -> None:
+        """The event stream of the lease holder broke: the client is gone, act as on expiry."""
+        with self._lock:
+            lease = self._lease
+            if lease is not None and secrets.compare_digest(lease.id, lease_id):
+                self._end_lease(lease, f"connection of client '{lease.client}' dropped")
+
     def _expire_leases(self) -> None:
         lease = self._lease
         if lease is None or self._clock() < lease.expires_at:
             return
+        self._end_lease(lease, f"lease of client '{lease.client}' expired")
+
+    def _end_lease(self, lease: Lease, why: str) -> None:
+        """The lease holder is presumed dead: stop its job, or disarm an idle stage."""
         self._lease = None
-        self.events.add("lease", f"lease of client '{lease.client}' expired (client gone?)", client=lease.client,
-                        expired=True)
+        self.events.add("lease", f"{why} (client gone?)", client=lease.client, expired=True)
         job = self._job
         if job is not None and job.lease_id == lease.id:
-            self._request_stop(job, f"lease of client '{lease.client}' expired")
+            self._request_stop(job, why)
         elif job is None and self._bridge is not None:
             ok = disarm_quietly(self._bridge, lambda m: self.events.add("warning", m))
-            self.stage.invalidate(f"client '{lease.client}' vanished; the stage was disarmed")
+            self.stage.invalidate(f"{why}; the stage was disarmed")
             self.events.add("disarmed", "stage disarmed at the safe output" if ok else "disarm failed",
-                            reason="lease expired")
+                            reason=why)
             self._persist()
+
+    @property
+    def closing(self) -> bool:
+        return self._closing
 
     def tick(self) -> None:
         """Periodic housekeeping (lease expiry); the runner calls it a few times a second."""

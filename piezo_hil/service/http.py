@@ -20,6 +20,8 @@ from piezo_hil.service.core import Service, ServiceError
 MAX_BODY = 64 * 1024
 LEASE_HEADER = "X-Piezo-Lease"
 MAX_WAIT_S = 30.0
+STREAM_PATH = "/v1/events/stream"
+STREAM_PING_S = 0.5
 
 Handler = Callable[["_Request"], tuple[int, Any]]
 
@@ -56,6 +58,7 @@ def _routes(svc: Service) -> list[tuple[str, re.Pattern[str], Handler]]:
         ("GET", re.compile(r"/v1/status"), lambda r: (200, svc.status())),
         ("GET", re.compile(r"/v1/state"), lambda r: (200, svc.state())),
         ("GET", re.compile(r"/v1/jobs"), lambda r: (200, {"jobs": svc.jobs()})),
+        ("GET", re.compile(STREAM_PATH), lambda r: (500, {})),   # served by ApiHandler._stream
         ("GET", re.compile(r"/v1/events"), lambda r: (200, dict(zip(("events", "last"), svc.events.since(
             _int_q(r.query, "since", 0), _float_q(r.query, "timeout", 0.0, 0.0, MAX_WAIT_S)))))),
         ("POST", re.compile(r"/v1/lease"), lambda r: (200, svc.acquire(str(r.body.get("client", ""))[:80]))),
@@ -139,6 +142,8 @@ class ApiHandler(BaseHTTPRequestHandler):
         if not isinstance(body, dict):
             return self._error(400, "request body must be a JSON object", "BadRequest")
         query = {k: v[-1] for k, v in parse_qs(url.query).items()}
+        if url.path == STREAM_PATH:
+            return self._stream(query)
         pat, handler = route
         try:
             status, payload = handler(_Request(self, pat.fullmatch(url.path), body, query))  # type: ignore[arg-type]
@@ -147,6 +152,38 @@ class ApiHandler(BaseHTTPRequestHandler):
         except Exception as exc:  # noqa: BLE001 — never kill the server thread
             return self._error(500, f"internal error: {type(exc).__name__}: {exc}", "InternalError")
         self._send(status, payload)
+
+    def _stream(self, query: dict[str, str]) -> None:
+        """Server-sent events. With a lease header the stream also keeps the lease alive, and
+        its breaking counts as the client's crash (the job is stopped, the stage disarmed)."""
+        svc = self.service
+        lease = self.headers.get(LEASE_HEADER)
+        try:
+            since = _int_q(query, "since", svc.events.last)
+            if lease:
+                svc.renew(lease)
+        except PiezoHilError as exc:
+            return self._error(_status_of(exc), " ".join(str(exc).split()), type(exc).__name__)
+        self.send_response(200)
+        self.send_header("Content-Type", "text/event-stream")
+        self.send_header("Cache-Control", "no-store")
+        self.send_header("Connection", "close")
+        self.end_headers()
+        self.close_connection = True
+        try:
+            while not svc.closing:
+                events, since = svc.events.since(since, timeout_s=STREAM_PING_S)
+                chunks = [f"id: {e['seq']}\nevent: {e['kind']}\ndata: {json.dumps(e, default=str)}\n\n"
+                          for e in events] or [": keep-alive\n\n"]
+                self.wfile.write("".join(chunks).encode("utf-8"))
+                self.wfile.flush()
+                if lease:
+                    svc.renew(lease)
+        except OSError:
+            if lease:
+                svc.connection_dropped(lease)
+        except PiezoHilError:
+            pass  # the lease ended: so does its stream
 
     def do_GET(self) -> None:  # noqa: N802
         self._handle("GET")

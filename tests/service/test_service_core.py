@@ -281,3 +281,31 @@ def test_the_config_file_is_read_once(fakes: ModuleType, tmp_path: Path) -> None
     started = svc.start(lease, "track", {"trajectory.amplitude_um": 1.0}, {"steps": 10})
     assert started["config"]["controller"]["k"] == 7500 and started["config"]["trajectory"]["amplitude_um"] == 1.0
     svc.shutdown("test over")
+
+
+def test_event_stream_and_its_drop_counts_as_a_crash(svc: Harness) -> None:
+    import socket
+    from urllib.parse import urlsplit
+    a = svc.client("alice")
+    lease = a.acquire()["lease"]
+    u = urlsplit(svc.runner.url)
+    sock = socket.create_connection((u.hostname, u.port), timeout=10)
+    sock.sendall(f"GET /v1/events/stream?since=0 HTTP/1.1\r\nHost: x\r\nAuthorization: Bearer {svc.token}\r\n"
+                 f"X-Piezo-Lease: {lease}\r\n\r\n".encode())
+    f = sock.makefile("rb")
+    head = [f.readline().decode()]
+    while head[-1] not in ("\r\n", ""):
+        head.append(f.readline().decode())
+    assert head[0].startswith("HTTP/1.1 200") and "Content-Type: text/event-stream\r\n" in head
+    job = a.start("init", args={"steps": 100_000, "step_s": 0.001})
+    seen: list[str] = []
+    while not any(f'"job_id": "{job["job_id"]}"' in x for x in seen if x.startswith("data:")):
+        seen.append(f.readline().decode())
+    assert any(x.startswith("event: lease") for x in seen)
+    f.close()
+    sock.close()                                         # the client process dies
+    out = svc.wait_outcome(svc.client("observer"), job["job_id"])
+    assert out["status"] == "stopped" and "connection of client 'alice' dropped" in out["stop_reason"]
+    assert "disarm(armed=True)" in svc.bridges[0].calls
+    code, _ = raw(svc, "GET", "/v1/events/stream", "bad")
+    assert code == 401
