@@ -24,6 +24,7 @@ from __future__ import annotations
 import copy
 import dataclasses
 import math
+import re
 import tomllib
 import typing
 from dataclasses import dataclass, field
@@ -499,9 +500,10 @@ def _check(cfg: Config, src: Mapping[str, str]) -> None:
     _check_trajectory(cfg, src)
     if cfg.recording.rerun == "save" and not cfg.recording.rerun_target:
         raise _err("recording.rerun_target", src, "needs a file path when recording.rerun = \"save\"")
-    if not cfg.bridge.url or "://" not in cfg.bridge.url:
-        raise _err("bridge.url", src, f"{_fmt(cfg.bridge.url)} is not a bridge URL; allowed schemes: "
-                                      "twin://, serial://, socket://, usb://")
+    url = cfg.bridge.url
+    if not ("://" in url or url.startswith("/") or re.fullmatch(r"COM\d+", url)):
+        raise _err("bridge.url", src, f"{_fmt(url)} is not a bridge URL; allowed: twin://, serial://PATH, "
+                                      "socket://HOST:PORT, usb://VID:PID, or a device path such as /dev/ttyACM0")
 
 
 def _check_controller(c: ControllerConfig, src: Mapping[str, str]) -> None:

@@ -23,7 +23,7 @@ from __future__ import annotations
 import datetime as _dt
 import threading
 import traceback
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, is_dataclass
 from typing import Any, Callable, Mapping, Protocol
 
 from piezo_hil.config import Config
@@ -285,7 +285,8 @@ class JobOutcome:
     def as_dict(self) -> dict[str, Any]:
         d = asdict(self)
         d.pop("exc")
-        d["recordings"] = [r if isinstance(r, (str, int, float, dict, list, type(None))) else str(r)
+        d["recordings"] = [asdict(r) if is_dataclass(r) and not isinstance(r, type) else
+                           r if isinstance(r, (str, int, float, dict, list, type(None))) else str(r)
                            for r in self.recordings]
         return d
 

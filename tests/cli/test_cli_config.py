@@ -84,7 +84,7 @@ def test_effective_config_round_trips_through_toml(tmp_path: Path) -> None:
                                                                              "at least one"]),
     ({"trajectory.kind": "file"}, ["'trajectory.file'", "CSV"]),
     ({"recording.rerun": "save"}, ["'recording.rerun_target'", "file path"]),
-    ({"bridge.url": "ttyACM0"}, ["'bridge.url'", "twin://"]),
+    ({"bridge.url": "ttyACM0"}, ["'bridge.url'", "twin://", "/dev/ttyACM0"]),
     ({"controller.live_bounds.k": [5, 1]}, ["'controller.live_bounds.k'", "[lo, hi]"]),
     ({"controller.k": math.inf}, ["'controller.k'", "finite"]),
 ])
@@ -150,6 +150,11 @@ def test_live_changes_inside_bounds_pass_and_outside_are_refused() -> None:
     prof = load_config(None, {"trajectory.kind": "profile"})
     with pytest.raises(ConfigError, match="fixed shape"):
         validate_live(prof, {"trajectory.frequency_hz": 10})
+
+
+def test_bare_device_paths_are_bridge_urls() -> None:
+    assert load_config(None, {"bridge.url": "/dev/ttyACM0"}).bridge.url == "/dev/ttyACM0"
+    assert load_config(None, {"bridge.url": "twin://?seed=3"}).bridge.url == "twin://?seed=3"
 
 
 def test_every_key_is_described() -> None:
