@@ -72,8 +72,8 @@ class BridgeSection:
     timeout_s: float = _f(2.0, "how long to wait for an answer from the bridge (s)", lo=0.0, lo_open=True, hi=600.0)
     slew_v_per_s: float = _f(50_000.0, "output slew-rate limit enforced by the firmware (V/s)",
                              lo=0.0, lo_open=True, hi=1e7)
-    watchdog_s: float = _f(0.1, "firmware watchdog: the bridge goes safe after this long without the host (s)",
-                           lo=0.0, lo_open=True, hi=60.0)
+    watchdog_s: float = _f(1.0, "firmware watchdog: the bridge goes safe after this long without the host (s)",
+                           lo=0.001, hi=60.0)
 
 
 @dataclass

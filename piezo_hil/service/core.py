@@ -155,6 +155,7 @@ class Service:
         self._bridge: Any = None
         self._closing = False
         self._job_counter = 0
+        self._last_keepalive = -1e18
         self.store.save(self.stage, self.last_outcome)
         if loaded.stale:
             self.events.add("state", self.stage.stale_reason or "state is stale", stale=True,
@@ -253,9 +254,33 @@ class Service:
         return self._closing
 
     def tick(self) -> None:
-        """Periodic housekeeping (lease expiry); the runner calls it a few times a second."""
+        """Periodic housekeeping: lease expiry, and the bridge's watchdog fed while idle and armed."""
         with self._lock:
             self._expire_leases()
+            self._keepalive()
+
+    def _keepalive(self) -> None:
+        """A job that ends well may leave the stage armed, holding its last output, so that the
+        next job starts from the state it left (the hysteresis memory stays valid). The firmware's
+        watchdog would fault an idle armed bridge: between jobs the service feeds it with
+        ``bridge.status()`` every quarter of ``bridge.watchdog_s``."""
+        b = self._bridge
+        if self._job is not None or b is None or getattr(b, "phase", None) not in ("armed",) \
+                or not callable(getattr(b, "status", None)):
+            return
+        now = self._clock()
+        if now - self._last_keepalive < self.config.bridge.watchdog_s / 4.0:
+            return
+        self._last_keepalive = now
+        try:
+            b.status()
+        except PiezoHilError as exc:
+            self.stage.invalidate(f"the bridge went safe while idle: {exc}")
+            self.events.add("warning", f"bridge keep-alive failed: {exc}")
+            disarm_quietly(b, lambda m: self.events.add("warning", m))
+            if isinstance(exc, BridgeConnectionError):
+                self._drop_bridge("link lost while idle")
+            self._persist()
 
     # -- jobs ---------------------------------------------------------------------------------------
     def start(self, lease_id: str | None, name: str, overrides: Mapping[str, Any] | None = None,

@@ -24,11 +24,12 @@ class ServiceRunner:
     (job stopped, stage disarmed, bridge closed, files removed).
     """
 
-    def __init__(self, service: Service, port: int | None = None, tick_s: float = 0.05) -> None:
+    def __init__(self, service: Service, port: int | None = None, tick_s: float | None = None) -> None:
         self.service = service
         self.token = secrets.token_urlsafe(32)
         self._port = service.config.service.port if port is None else port
-        self._tick_s = tick_s
+        # housekeeping often enough to feed the bridge watchdog (every quarter of it) and see leases expire
+        self._tick_s = tick_s if tick_s is not None else min(0.05, service.config.bridge.watchdog_s / 8.0)
         self._server: ApiServer | None = None
         self._threads: list[threading.Thread] = []
         self._halt = threading.Event()

@@ -20,10 +20,12 @@ from piezo_hil.jobs import JobContext, JobRegistry, default_registry
 
 class FakeBridge:
     """open → arm → servo_step… → disarm → close, with u clamped to the stage limits (as the firmware
-    does) and a first-order plant y' = (g·u - y)/τ (τ = 2.36 ms, §3.2.2; g = 1.2 µm/V)."""
+    does) and a first-order plant y' = (g·u - y)/τ (τ = 2.36 ms, §3.2.2; g = 1.2 µm/V). With
+    `watchdog_s` > 0, an armed bridge without a frame (servo_step, status) for that long faults
+    and goes to the safe output, like the firmware."""
 
     def __init__(self, url: str = "fake://", safe_v: float = 0.0, log: Path | None = None,
-                 dt_s: float = 1e-4) -> None:
+                 dt_s: float = 1e-4, watchdog_s: float = 0.0) -> None:
         self.url, self.safe_v, self.log, self.dt_s = url, safe_v, log, dt_s
         self.calls: list[str] = []
         self.armed = False
@@ -31,12 +33,33 @@ class FakeBridge:
         self.u_v = safe_v
         self.y_um = 1.2 * safe_v
         self.lock = threading.Lock()
+        self.watchdog_s = watchdog_s
+        self.last_frame = time.monotonic()
+        self.status_calls = 0
 
     def _note(self, what: str) -> None:
         self.calls.append(what)
         if self.log is not None:
             with self.log.open("a") as f:
                 f.write(json.dumps({"bridge": what, "t": time.time()}) + "\n")
+
+    @property
+    def phase(self) -> str:
+        return "closed" if self.closed else "armed" if self.armed else "configured"
+
+    def status(self) -> dict[str, Any]:
+        """Feeds the watchdog, like the HAL's status()."""
+        self._watchdog()
+        self.status_calls += 1
+        return {"armed": self.armed}
+
+    def _watchdog(self) -> None:
+        now = time.monotonic()
+        if self.armed and self.watchdog_s and now - self.last_frame > self.watchdog_s:
+            self.armed, self.u_v = False, self.safe_v
+            self._note("fault WATCHDOG")
+            raise FaultError(f"bridge fault WATCHDOG: no frame for {now - self.last_frame:.3f} s", 3, "WATCHDOG")
+        self.last_frame = now
 
     def arm(self) -> None:
         if self.closed:
@@ -48,6 +71,7 @@ class FakeBridge:
         with self.lock:
             if not self.armed:
                 raise LifecycleError("servo_step before arm")
+            self._watchdog()
             self.u_v = min(10.0, max(-2.0, u_v))
             self.y_um += self.dt_s / 2.36e-3 * (1.2 * self.u_v - self.y_um)
             return self.y_um

@@ -20,7 +20,7 @@ from piezo_hil.service.runner import ServiceRunner
 
 
 class Harness:
-    def __init__(self, fakes: ModuleType, state_dir: Path, lease_s: float = 5.0) -> None:
+    def __init__(self, fakes: ModuleType, state_dir: Path, lease_s: float = 60.0) -> None:
         self.bridges: list[Any] = []
         self.recorders = fakes.RecorderFactory()
 
@@ -309,3 +309,31 @@ def test_event_stream_and_its_drop_counts_as_a_crash(svc: Harness) -> None:
     assert "disarm(armed=True)" in svc.bridges[0].calls
     code, _ = raw(svc, "GET", "/v1/events/stream", "bad")
     assert code == 401
+
+
+def test_idle_armed_bridge_is_kept_alive_between_jobs(fakes: ModuleType, tmp_path: Path) -> None:
+    bridges: list[Any] = []
+
+    def factory(url: str, cfg: Any) -> Any:
+        bridges.append(fakes.FakeBridge(url, watchdog_s=cfg.bridge.watchdog_s))
+        return bridges[-1]
+
+    svc = Service(registry=fakes.registry(), bridge_factory=factory,
+                  overrides={"service.state_dir": str(tmp_path / "st"), "service.port": 0,
+                             "bridge.watchdog_s": 0.2})
+    runner = ServiceRunner(svc).start()
+    try:
+        c = ServiceClient(runner.url, runner.token, client_name="alice")
+        with c.leased():
+            out = Harness.wait_outcome(None, c, c.start("init", args={"steps": 50})["job_id"])  # type: ignore[arg-type]
+        assert out["status"] == "ok"
+        time.sleep(1.0)                                   # five watchdog periods with no job
+        b = bridges[0]
+        assert b.armed and "fault WATCHDOG" not in b.calls and b.status_calls >= 4
+        assert c.state()["initialised"] is True           # the held stage keeps its initialisation
+        with c.leased():
+            out = Harness.wait_outcome(None, c, c.start("track", args={"steps": 200})["job_id"])  # type: ignore[arg-type]
+        assert out["status"] == "ok" and "fault WATCHDOG" not in b.calls
+    finally:
+        runner.stop()
+    assert not bridges[0].armed and bridges[0].closed
