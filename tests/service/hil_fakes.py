@@ -34,7 +34,8 @@ class FakeBridge:
         self.y_um = 1.2 * safe_v
         self.lock = threading.Lock()
         self.watchdog_s = watchdog_s
-        self.last_frame = time.monotonic()
+        self.clock = time.monotonic
+        self.last_frame = self.clock()
         self.status_calls = 0
 
     def _note(self, what: str) -> None:
@@ -54,7 +55,7 @@ class FakeBridge:
         return {"armed": self.armed}
 
     def _watchdog(self) -> None:
-        now = time.monotonic()
+        now = self.clock()
         if self.armed and self.watchdog_s and now - self.last_frame > self.watchdog_s:
             self.armed, self.u_v = False, self.safe_v
             self._note("fault WATCHDOG")

@@ -312,28 +312,31 @@ def test_event_stream_and_its_drop_counts_as_a_crash(svc: Harness) -> None:
 
 
 def test_idle_armed_bridge_is_kept_alive_between_jobs(fakes: ModuleType, tmp_path: Path) -> None:
+    clock = [0.0]
     bridges: list[Any] = []
 
     def factory(url: str, cfg: Any) -> Any:
-        bridges.append(fakes.FakeBridge(url, watchdog_s=cfg.bridge.watchdog_s))
-        return bridges[-1]
+        b = fakes.FakeBridge(url, watchdog_s=cfg.bridge.watchdog_s)
+        b.clock = lambda: clock[0]                         # the watchdog on the test's clock
+        bridges.append(b)
+        return b
 
-    svc = Service(registry=fakes.registry(), bridge_factory=factory,
-                  overrides={"service.state_dir": str(tmp_path / "st"), "service.port": 0,
-                             "bridge.watchdog_s": 0.2})
-    runner = ServiceRunner(svc).start()
-    try:
-        c = ServiceClient(runner.url, runner.token, client_name="alice")
-        with c.leased():
-            out = Harness.wait_outcome(None, c, c.start("init", args={"steps": 50})["job_id"])  # type: ignore[arg-type]
-        assert out["status"] == "ok"
-        time.sleep(1.0)                                   # five watchdog periods with no job
-        b = bridges[0]
-        assert b.armed and "fault WATCHDOG" not in b.calls and b.status_calls >= 4
-        assert c.state()["initialised"] is True           # the held stage keeps its initialisation
-        with c.leased():
-            out = Harness.wait_outcome(None, c, c.start("track", args={"steps": 200})["job_id"])  # type: ignore[arg-type]
-        assert out["status"] == "ok" and "fault WATCHDOG" not in b.calls
-    finally:
-        runner.stop()
-    assert not bridges[0].armed and bridges[0].closed
+    svc = Service(registry=fakes.registry(), bridge_factory=factory, clock=lambda: clock[0],
+                  overrides={"service.state_dir": str(tmp_path / "st"), "bridge.watchdog_s": 0.2})
+    lease = svc.acquire("alice")["lease"]
+    job = svc.start(lease, "init", args={"steps": 50})
+    svc._job.thread.join(10)  # type: ignore[union-attr]
+    assert svc.last_outcome and svc.last_outcome["status"] == "ok" and svc.stage.initialised
+    b = bridges[0]
+    for _ in range(100):                                   # 5 s of idle time, ticks every 50 ms
+        clock[0] += 0.05
+        svc.tick()
+        svc.renew(lease)
+    assert b.armed and "fault WATCHDOG" not in b.calls and b.status_calls >= 50   # every 50 ms or 100 ms
+    assert svc.stage.initialised                           # the held stage keeps its initialisation
+    clock[0] += 0.3                                        # a stall longer than the watchdog
+    svc.tick()
+    assert "fault WATCHDOG" in b.calls and not b.armed
+    assert not svc.stage.initialised and "went safe while idle" in (svc.stage.stale_reason or "")
+    assert job["job"] == "init"
+    svc.shutdown("test over")
