@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import http.client
 import json
 import os
 import socket
@@ -10,6 +11,7 @@ import threading
 import urllib.error
 import urllib.request
 from pathlib import Path
+from urllib.parse import urlsplit
 from typing import Any, Iterator, Mapping
 
 from piezo_hil.errors import ConfigError, PiezoHilError
@@ -168,36 +170,101 @@ class ServiceClient:
         return r["events"], r["last"]
 
 
+class EventStream:
+    """The service's server-sent events (GET /v1/events/stream). Opened with the lease, the
+    stream keeps the lease alive, and if this process dies the service notices at once."""
+
+    def __init__(self, client: "ServiceClient", since: int, timeout_s: float = 10.0) -> None:
+        u = urlsplit(client.url)
+        self._conn = http.client.HTTPConnection(u.hostname or "127.0.0.1", u.port or 80, timeout=timeout_s)
+        headers = {"Authorization": f"Bearer {client.token}"}
+        if client.lease:
+            headers[LEASE_HEADER] = client.lease
+        try:
+            self._conn.request("GET", f"/v1/events/stream?since={since}", headers=headers)
+            self._resp = self._conn.getresponse()
+        except (OSError, http.client.HTTPException) as exc:
+            raise ServiceConnectionError(f"cannot reach the service at {client.url}: {exc}") from None
+        if self._resp.status != 200:
+            try:
+                msg = json.loads(self._resp.read() or b"{}").get("error", self._resp.reason)
+            except ValueError:
+                msg = self._resp.reason
+            raise ServiceRefused(f"service refused ({self._resp.status}): {msg}", self._resp.status)
+
+    def __iter__(self) -> Iterator[dict[str, Any]]:
+        data: list[str] = []
+        while True:
+            try:
+                raw = self._resp.readline()
+            except (OSError, http.client.HTTPException) as exc:
+                if isinstance(exc, (socket.timeout, TimeoutError)):
+                    raise ServiceProtocolError("the service's event stream went silent") from None
+                raise ServiceConnectionError(f"the service's event stream broke: {exc}") from None
+            if not raw:
+                raise ServiceConnectionError("the service closed its event stream (shutting down?)")
+            line = raw.decode("utf-8").rstrip("\r\n")
+            if line.startswith("data:"):
+                data.append(line[5:].strip())
+            elif not line and data:
+                try:
+                    yield json.loads("\n".join(data))
+                except ValueError as exc:
+                    raise ServiceProtocolError(f"bad event from the service: {exc}") from None
+                data = []
+
+    def close(self) -> None:
+        with contextlib.suppress(Exception):
+            self._resp.close()
+        with contextlib.suppress(Exception):
+            self._conn.close()
+
+
+def _outcome(e: Mapping[str, Any]) -> dict[str, Any]:
+    return {k: e.get(k) for k in ("name", "status", "results", "error", "error_type", "recordings", "job_id",
+                                  "stop_reason")}
+
+
 def follow_job(client: ServiceClient, job: str, overrides: Mapping[str, Any], args: Mapping[str, Any],
                progress: Progress) -> dict[str, Any]:
-    """Lease the stage, start `job`, show its progress, and return its outcome (Ctrl-C stops it)."""
-    with client.leased():
-        since = client.events(0)[1]
-        started = client.start(job, overrides, args)
-        job_id = started["job_id"]
+    """Lease the stage, start `job`, show its progress, and return its outcome.
+
+    The lease is held through the event stream: if this process is killed, the service stops
+    the job and disarms at once. Ctrl-C asks the service to stop and waits for the outcome.
+    The lease is released *before* the stream is closed, so a normal end is not a crash.
+    """
+    client.acquire()
+    stream: EventStream | None = None
+    try:
+        stream = EventStream(client, client.events(0)[1])
+        job_id = client.start(job, overrides, args)["job_id"]
         phase = None
-        try:
-            while True:
-                events, since = client.events(since, timeout_s=1.0)
-                for e in events:
-                    if e.get("job_id") != job_id:
-                        continue
-                    if e["kind"] == "progress":
-                        if e.get("phase") != phase:
-                            phase = e.get("phase")
-                            progress.phase(str(phase), e.get("total"))
-                        progress.update(float(e.get("done") or 0.0), str(e.get("note") or ""))
-                    elif e["kind"] == "outcome":
-                        progress.finish()
-                        return {k: e[k] for k in ("name", "status", "results", "error", "error_type",
-                                                  "recordings", "job_id", "stop_reason") if k in e}
-        except KeyboardInterrupt:
-            client.stop()
-            while True:  # the service disarms; wait for its outcome so the exit code is honest
-                events, since = client.events(since, timeout_s=1.0)
-                for e in events:
-                    if e.get("job_id") == job_id and e["kind"] == "outcome":
-                        progress.finish()
-                        out = {k: e.get(k) for k in ("name", "status", "results", "error", "recordings")}
-                        out["error_type"] = "Interrupted"
-                        return out
+        interrupted = False
+        events = iter(stream)
+        while True:
+            try:
+                e = next(events)
+            except KeyboardInterrupt:
+                if interrupted:
+                    raise
+                interrupted = True
+                client.stop()
+                continue
+            if e.get("job_id") != job_id:
+                continue
+            if e["kind"] == "progress":
+                if e.get("phase") != phase:
+                    phase = e.get("phase")
+                    progress.phase(str(phase), e.get("total"))
+                progress.update(float(e.get("done") or 0.0), str(e.get("note") or ""))
+            elif e["kind"] == "outcome":
+                progress.finish()
+                out = _outcome(e)
+                if interrupted:
+                    out["error_type"] = "Interrupted"
+                return out
+    finally:
+        with contextlib.suppress(PiezoHilError):
+            client.release()
+        if stream is not None:
+            stream.close()

@@ -137,3 +137,47 @@ def test_progress_state_throttles_events_for_the_service() -> None:
     assert 9 <= len(seen) <= 13                           # one per second of wall time, not one per update
     assert ps.snapshot()["done"] == 100
     assert format_duration(3725) == "1:02:05" and format_duration(None) == "--:--"
+
+
+def test_a_killed_client_is_noticed_by_its_dropped_stream(fakes: ModuleType, tmp_path: Path) -> None:
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+    bridges: list[Any] = []
+    reg = fakes.registry()
+
+    def slow_init(ctx: Any) -> Any:
+        ctx.args.update(steps=1_000_000, step_s=0.001)
+        return fakes.init_job(ctx)
+
+    reg.register("init", slow_init)
+    svc = Service(registry=reg, bridge_factory=lambda u, c: bridges.append(fakes.FakeBridge(u)) or bridges[-1],
+                  overrides={"service.state_dir": str(tmp_path / "st"), "service.port": 0, "service.lease_s": 600})
+    runner = ServiceRunner(svc).start()
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).parents[2])}
+    proc = subprocess.Popen([sys.executable, "-m", "piezo_hil", "init", "-q", "--service", runner.url,
+                             "--token-file", str(runner.token_path), "--client-name", "doomed"],
+                            env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    try:
+        deadline = time.monotonic() + 60                      # a hang guard, not a measurement
+        while (svc.status()["job"] or {}).get("job") != "init":
+            assert proc.poll() is None and time.monotonic() < deadline, proc.communicate()
+            time.sleep(0.02)
+        job_id = svc.status()["job"]["job_id"]
+        proc.send_signal(signal.SIGKILL)                      # no chance to stop or release
+        proc.wait()
+        while (svc.last_outcome or {}).get("job_id") != job_id:
+            assert time.monotonic() < deadline, "the service did not notice the dead client"
+            time.sleep(0.02)
+        out = svc.last_outcome
+        # noticed through the dropped event stream, long before the 600 s lease could expire
+        assert out["status"] == "stopped" and "connection of client 'doomed' dropped" in out["stop_reason"]
+        assert not bridges[0].armed and "disarm(armed=True)" in bridges[0].calls
+        assert svc.status()["owner"] is None                  # the stage is free again
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        runner.stop()
