@@ -14,6 +14,7 @@ from pathlib import Path
 from urllib.parse import urlsplit
 from typing import Any, Iterator, Mapping
 
+from piezo_hil import errors
 from piezo_hil.errors import ConfigError, PiezoHilError
 from piezo_hil.jobs import NotAvailable, UnknownJob
 from piezo_hil.progress import Progress
@@ -91,6 +92,12 @@ class ServiceClient:
                 msg, kind = str(exc.reason), ""
             if exc.code == 400:
                 raise ConfigError(f"service refused: {msg}") from None
+            if exc.code == 502:  # the bridge behind the service: keep the error's family (exit code)
+                cls = getattr(errors, str(kind), None)
+                if isinstance(cls, type) and issubclass(cls, errors.BridgeError) and cls is not errors.FaultError:
+                    raise cls(f"service: {msg}") from None
+                if cls is errors.FaultError:
+                    raise errors.FaultError(f"service: {msg}") from None
             if exc.code == 404 and kind == "UnknownJob":
                 raise UnknownJob(msg) from None
             if exc.code == 501:

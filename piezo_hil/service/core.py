@@ -126,6 +126,11 @@ class _Running:
 BridgeFactory = Callable[[str, Config], Any]
 
 
+def _same(a: str, b: str) -> bool:
+    """Constant-time comparison of ids that came from a client (any characters)."""
+    return secrets.compare_digest(a.encode("utf-8", "replace"), b.encode("utf-8", "replace"))
+
+
 class Service:
     """Owns one bridge (opened with `bridge_factory(config.bridge.url, config)`) and runs jobs."""
 
@@ -201,7 +206,7 @@ class Service:
         if not lease_id:
             raise LeaseRequired("this request drives the stage: acquire a lease first (POST /v1/lease) and send it "
                                 "in the X-Piezo-Lease header")
-        if self._lease is None or not secrets.compare_digest(self._lease.id, lease_id):
+        if self._lease is None or not _same(self._lease.id, lease_id):
             owner = f"; the stage is owned by '{self._lease.client}'" if self._lease else ""
             raise LeaseRequired(f"lease {lease_id[:8]}… is not valid (expired or released){owner}")
         return self._lease
@@ -226,7 +231,7 @@ class Service:
         """The event stream of the lease holder broke: the client is gone, act as on expiry."""
         with self._lock:
             lease = self._lease
-            if lease is not None and secrets.compare_digest(lease.id, lease_id):
+            if lease is not None and _same(lease.id, lease_id):
                 self._end_lease(lease, f"connection of client '{lease.client}' dropped")
 
     def _expire_leases(self) -> None:

@@ -13,7 +13,7 @@ from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from typing import Any, Callable
 from urllib.parse import parse_qs, urlsplit
 
-from piezo_hil.errors import ConfigError, PiezoHilError
+from piezo_hil.errors import BridgeError, ConfigError, PiezoHilError
 from piezo_hil.jobs import NotAvailable, UnknownJob
 from piezo_hil.service.core import Service, ServiceError
 
@@ -74,6 +74,8 @@ def _routes(svc: Service) -> list[tuple[str, re.Pattern[str], Handler]]:
 def _status_of(exc: PiezoHilError) -> int:
     if isinstance(exc, ServiceError):
         return exc.status
+    if isinstance(exc, BridgeError):
+        return 502      # the bridge behind the service failed (connection, protocol, fault…)
     if isinstance(exc, UnknownJob):
         return 404
     if isinstance(exc, NotAvailable):

@@ -340,3 +340,30 @@ def test_idle_armed_bridge_is_kept_alive_between_jobs(fakes: ModuleType, tmp_pat
     assert not svc.stage.initialised and "went safe while idle" in (svc.stage.stale_reason or "")
     assert job["job"] == "init"
     svc.shutdown("test over")
+
+
+def test_bridge_errors_behind_the_service_keep_their_family(fakes: ModuleType, tmp_path: Path) -> None:
+    from piezo_hil.errors import BridgeConnectionError
+
+    calls = [0]
+
+    def flaky(url: str, cfg: Any) -> Any:
+        calls[0] += 1
+        raise BridgeConnectionError(f"cannot open {url}: device unplugged")
+
+    svc = Service(registry=fakes.registry(), bridge_factory=flaky,
+                  overrides={"service.state_dir": str(tmp_path / "st"), "service.port": 0})
+    runner = ServiceRunner(svc).start()
+    try:
+        c = ServiceClient(runner.url, runner.token, client_name="a")
+        with c.leased():
+            with pytest.raises(BridgeConnectionError, match="device unplugged"):
+                c.start("init")
+            c.lease = c.lease + "é"                       # odd bytes in a header are refused, not a crash
+            with pytest.raises(ServiceRefused) as ei:
+                c.renew()
+            assert ei.value.status == 403
+            c.lease = c.lease[:-1]
+        assert calls[0] == 1 and svc.status()["job"] is None
+    finally:
+        runner.stop()
