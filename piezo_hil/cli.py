@@ -334,7 +334,7 @@ class _App:
             return self.run_job("replay", {"input": a.input, "speed": a.speed})
         return self.run_job(cmd, {})
 
-    # -- helpers --
+    # -- shared pieces --
     def config(self) -> Config:
         return load_config(self.args.config, _overrides(self.args), override_source="command line")
 
