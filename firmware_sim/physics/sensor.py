@@ -1,0 +1,80 @@
+"""Capacitive sensor electronics and the ADC.
+
+    ṡ = (y - s)/τ_s,  τ_s = 1/(2π f_s)                  first-order electronics (in ``lti``)
+    m[k] = (1 - φ)·s[k - n] + φ·s[k - n - 1]            delay D = delay_s·f_sample = n + φ samples
+    v[k] = (m[k] + e[k]) / κ,   e[k] ~ N(0, σ²)          κ µm/V; σ in nm (±3.6 nm read as ±3σ)
+    code = round((v - v_min)/LSB) - 2**(bits-1)          signed; clipped, with a saturation flag
+
+The fractional part of the delay is linear interpolation between samples. Noise is drawn in
+fixed chunks of ``NOISE_CHUNK`` samples, chunk i from the seed sequence (seed, i), so sample k's
+noise depends only on (seed, k): one-at-a-time and block runs see the same sequence.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from firmware_sim.params import AdcParams
+
+NOISE_CHUNK = 1 << 16
+
+
+def noise_chunk(seed: int, index: int, sigma: float) -> np.ndarray:
+    """Gaussian noise (same unit as sigma) for samples index·NOISE_CHUNK ... +NOISE_CHUNK-1."""
+    rng = np.random.default_rng([seed, index])
+    return rng.standard_normal(NOISE_CHUNK) * sigma
+
+
+def noise_block(seed: int, start: int, count: int, sigma: float) -> np.ndarray:
+    """Noise of samples start .. start+count-1."""
+    first, last = start // NOISE_CHUNK, (start + count - 1) // NOISE_CHUNK
+    if count <= 0:
+        return np.zeros(0)
+    parts = [noise_chunk(seed, i, sigma) for i in range(first, last + 1)]
+    allv = np.concatenate(parts)
+    off = start - first * NOISE_CHUNK
+    return allv[off:off + count]
+
+
+@dataclass(frozen=True)
+class Adc:
+    """Signed N-bit converter over [v_min, v_max)."""
+
+    bits: int
+    v_min: float
+    v_max: float
+
+    @classmethod
+    def from_params(cls, p: AdcParams) -> Adc:
+        return cls(p.bits, p.v_min, p.v_max)
+
+    @property
+    def lsb_v(self) -> float:
+        return (self.v_max - self.v_min) / (1 << self.bits)
+
+    @property
+    def code_min(self) -> int:
+        return -(1 << (self.bits - 1))
+
+    @property
+    def code_max(self) -> int:
+        return (1 << (self.bits - 1)) - 1
+
+    def volts(self, code: int) -> float:
+        return self.v_min + (code - self.code_min) * self.lsb_v
+
+    def convert(self, v: float) -> tuple[int, bool]:
+        """Code of v (V) and whether the converter saturated (code clipped)."""
+        c = round((v - self.v_min) / self.lsb_v) + self.code_min
+        if c > self.code_max:
+            return self.code_max, True
+        if c < self.code_min:
+            return self.code_min, True
+        return c, False
+
+    def convert_block(self, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        c = np.rint((v - self.v_min) / self.lsb_v) + self.code_min
+        sat = (c > self.code_max) | (c < self.code_min)
+        return np.clip(c, self.code_min, self.code_max).astype(np.int64), sat

@@ -1,0 +1,294 @@
+"""The bench twin: DAC -> amplifier -> Preisach hysteresis -> relaxation/creep -> mechanics
+-> sensor -> ADC, advancing in virtual time one sample (``step``) or one block (``run_block``)
+at a time.
+
+Timing convention: ``step(code)`` holds the code on the DAC for one sample period and returns
+the ADC conversion taken at the end of that period; ``time_s`` is then advanced by 1/f_s.
+
+The per-sample path (``step``) is pure-Python scalar arithmetic. ``run_block`` runs the
+nonlinear front end (amplifier, hysteresis) in a tight scalar loop and the linear section
+(relaxation, mechanics, sensor) with ``scipy.signal.lfilter`` mode by mode; both compute the
+same equations, so they agree to rounding (an ADC code may differ by one LSB).
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from scipy.signal import lfilter
+
+from firmware_sim.params import TwinParams, TwinParamError, load_twin_params
+from firmware_sim.physics.amplifier import Amplifier
+from firmware_sim.physics.dac import Dac
+from firmware_sim.physics.lti import ModalZoh, StateSpace, cascade, modal_zoh
+from firmware_sim.physics.mechanics import mechanics_system
+from firmware_sim.physics.preisach import Preisach
+from firmware_sim.physics.relaxation import relaxation_system
+from firmware_sim.physics.sensor import NOISE_CHUNK, Adc, noise_block, noise_chunk
+
+__all__ = ["Calibration", "Twin", "TwinBlock", "load_twin_params", "TwinParams", "TwinParamError"]
+
+
+@dataclass(frozen=True)
+class TwinBlock:
+    adc_codes: np.ndarray  # int64, one per input code
+    saturated: np.ndarray  # bool
+    true_um: np.ndarray  # float: noise-free, undelayed stage displacement (µm)
+
+
+@dataclass(frozen=True)
+class Calibration:
+    """What the bridge reports in its handshake: codes <-> V and V <-> µm."""
+
+    dac_bits: int
+    dac_v_min: float  # V at DAC code 0 (amplifier input)
+    dac_lsb_v: float
+    adc_bits: int
+    adc_code_min: int  # signed codes
+    adc_code_max: int
+    adc_v_min: float  # V at code adc_code_min
+    adc_lsb_v: float
+    sensor_um_per_v: float
+    amplifier_gain: float
+    amplifier_v_out_min: float
+    amplifier_v_out_max: float
+
+    @property
+    def dac_code_max(self) -> int:
+        return (1 << self.dac_bits) - 1
+
+    @property
+    def u_min_v(self) -> float:
+        return self.dac_v_min
+
+    @property
+    def u_max_v(self) -> float:
+        return self.dac_v_min + self.dac_code_max * self.dac_lsb_v
+
+    def dac_volts(self, code: int) -> float:
+        return self.dac_v_min + code * self.dac_lsb_v
+
+    def dac_code(self, u_v: float) -> int:
+        c = round((u_v - self.dac_v_min) / self.dac_lsb_v)
+        return 0 if c < 0 else self.dac_code_max if c > self.dac_code_max else int(c)
+
+    def adc_volts(self, code: int) -> float:
+        return self.adc_v_min + (code - self.adc_code_min) * self.adc_lsb_v
+
+    def adc_um(self, code: int) -> float:
+        return self.adc_volts(code) * self.sensor_um_per_v
+
+    @property
+    def y_max_um(self) -> float:
+        """Largest displacement the ADC can report before it saturates (µm)."""
+        return self.adc_volts(self.adc_code_max) * self.sensor_um_per_v
+
+    @property
+    def y_min_um(self) -> float:
+        return self.adc_v_min * self.sensor_um_per_v
+
+
+def plant_linear_system(p: TwinParams) -> StateSpace:
+    """Inputs (relaxing r, instantaneous d) in µm; outputs (true y, sensed s) in µm."""
+    tau_s = 1.0 / (2.0 * math.pi * p.sensor.bandwidth_hz)
+    sensor = StateSpace(np.array([[-1.0 / tau_s]]), np.array([[1.0 / tau_s]]),
+                        np.array([[0.0], [1.0]]), np.array([[1.0], [0.0]]))
+    return cascade(relaxation_system(p.relaxation), mechanics_system(p.mechanics), sensor)
+
+
+class Twin:
+    """The emulated bench. ``seed`` makes the run bit-for-bit repeatable."""
+
+    def __init__(self, params: TwinParams | str, sample_rate_hz: float, seed: int = 0) -> None:
+        if isinstance(params, (str, Path)):
+            params = load_twin_params(params)
+        if not (isinstance(sample_rate_hz, (int, float)) and 1_000 <= sample_rate_hz <= 200_000):
+            raise ValueError(f"sample_rate_hz {sample_rate_hz!r} outside 1000..200000 Hz")
+        if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+            raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
+        self.params = params
+        self.sample_rate_hz = float(sample_rate_hz)
+        self.dt_s = 1.0 / self.sample_rate_hz
+        self.seed = seed
+        self.dac = Dac.from_params(params.dac)
+        self.adc = Adc.from_params(params.adc)
+        a = params.amplifier
+        s = params.sensor
+        self.calibration = Calibration(
+            dac_bits=self.dac.bits, dac_v_min=self.dac.v_min, dac_lsb_v=self.dac.lsb_v,
+            adc_bits=self.adc.bits, adc_code_min=self.adc.code_min, adc_code_max=self.adc.code_max,
+            adc_v_min=self.adc.v_min, adc_lsb_v=self.adc.lsb_v, sensor_um_per_v=s.um_per_v,
+            amplifier_gain=a.gain, amplifier_v_out_min=a.v_out_min, amplifier_v_out_max=a.v_out_max)
+        h = params.hysteresis
+        self._lat = list(h.lattice_um_per_v)
+        self._inst = h.lattice_instant_fraction
+        self._offset = h.offset_um
+        self.amplifier = Amplifier(a, self.dt_s, v0=0.0)
+        self.preisach = Preisach(h.term_weight_um, h.term_center_v, h.term_width_v,
+                                 h.v_min, h.v_max, v0=self.amplifier.v)
+        self.modal: ModalZoh = modal_zoh(plant_linear_system(params), self.dt_s)
+        r0, d0 = self._split(self.preisach.y, self.amplifier.v)
+        xi0 = self.modal.steady_state(np.array([r0, d0]))
+        self._lam = [complex(v) for v in self.modal.lam]
+        self._g_r = [complex(v) for v in self.modal.gain[:, 0]]
+        self._g_d = [complex(v) for v in self.modal.gain[:, 1]]
+        self._c_true = [complex(v) for v in self.modal.out[0]]
+        self._c_sense = [complex(v) for v in self.modal.out[1]]
+        self._xi = [complex(v) for v in xi0]
+        # sensor delay: D = n + phi samples, history of sensed values s[k]
+        delay = s.delay_s * self.sample_rate_hz
+        self._delay_n = int(math.floor(delay + 1e-9))
+        self._delay_phi = max(0.0, delay - self._delay_n)
+        s0 = self._sense_now()
+        self._hist: deque[float] = deque([s0] * (self._delay_n + 2), maxlen=self._delay_n + 2)
+        self._noise_sigma_um = s.noise_sigma_nm * 1e-3
+        self._inv_um_per_v = 1.0 / s.um_per_v
+        self._k = 0  # samples taken
+        self._chunk_index = -1
+        self._chunk: list[float] = []
+        self.last_u_v = self.dac.volts(self.dac.code(0.0))
+
+    # --- helpers -----------------------------------------------------------------------
+    def _split(self, y_preisach: float, v: float) -> tuple[float, float]:
+        """Static output -> (relaxing input r, instantaneous input d), µm."""
+        lat = 0.0
+        vp = 1.0
+        for a in self._lat:
+            vp *= v
+            lat += a * vp
+        d = self._inst * lat
+        return y_preisach + lat - d + self._offset, d
+
+    def _sense_now(self) -> float:
+        return sum(c * x for c, x in zip(self._c_sense, self._xi)).real
+
+    @property
+    def time_s(self) -> float:
+        return self._k * self.dt_s
+
+    @property
+    def samples(self) -> int:
+        return self._k
+
+    @property
+    def true_position_um(self) -> float:
+        """Noise-free, undelayed stage displacement now (µm) — the truth no bench can measure."""
+        return sum(c * x for c, x in zip(self._c_true, self._xi)).real
+
+    @property
+    def amplifier_output_v(self) -> float:
+        return self.amplifier.v
+
+    def static_output_um(self, v_actuator: float | None = None) -> float:
+        """Static (fully relaxed) displacement of the present hysteresis state (µm)."""
+        v = self.amplifier.v if v_actuator is None else v_actuator
+        r, d = self._split(self.preisach.y, v)
+        return r + d
+
+    def dac_code(self, u_v: float) -> int:
+        return self.calibration.dac_code(u_v)
+
+    def dac_volts(self, code: int) -> float:
+        return self.calibration.dac_volts(code)
+
+    def adc_volts(self, code: int) -> float:
+        return self.calibration.adc_volts(code)
+
+    def adc_um(self, code: int) -> float:
+        return self.calibration.adc_um(code)
+
+    # --- one sample ------------------------------------------------------------------------
+    def step(self, dac_code: int) -> tuple[int, bool]:
+        """Hold dac_code for one sample; return (ADC code, saturated) at its end."""
+        if not 0 <= dac_code <= self.dac.code_max:
+            raise ValueError(f"DAC code {dac_code} outside 0..{self.dac.code_max}")
+        u = self.dac.v_min + dac_code * self.dac.lsb_v
+        self.last_u_v = u
+        v = self.amplifier.step(u)
+        yp = self.preisach.update(v)
+        r, d = self._split(yp, v)
+        xi = [lam * x + gr * r + gd * d
+              for lam, x, gr, gd in zip(self._lam, self._xi, self._g_r, self._g_d)]
+        self._xi = xi
+        sensed = sum(c * x for c, x in zip(self._c_sense, xi)).real
+        hist = self._hist
+        hist.append(sensed)
+        n = self._delay_n
+        phi = self._delay_phi
+        m = hist[-1 - n] if phi == 0.0 else (1.0 - phi) * hist[-1 - n] + phi * hist[-2 - n]
+        k = self._k
+        ci, off = divmod(k, NOISE_CHUNK)
+        if ci != self._chunk_index:
+            self._chunk = noise_chunk(self.seed, ci, self._noise_sigma_um).tolist()
+            self._chunk_index = ci
+        self._k = k + 1
+        return self.adc.convert((m + self._chunk[off]) * self._inv_um_per_v)
+
+    # --- a block of samples --------------------------------------------------------------
+    def run_block(self, dac_codes: np.ndarray | list[int]) -> TwinBlock:
+        """Run the codes open loop; same physics and noise as calling ``step`` on each."""
+        codes = np.asarray(dac_codes)
+        if codes.ndim != 1:
+            raise ValueError("dac_codes must be one-dimensional")
+        n_s = codes.size
+        if n_s == 0:
+            z = np.zeros(0)
+            return TwinBlock(z.astype(np.int64), z.astype(bool), z)
+        if not np.issubdtype(codes.dtype, np.integer):
+            raise ValueError(f"dac_codes must be integers, got dtype {codes.dtype}")
+        lo, hi = int(codes.min()), int(codes.max())
+        if lo < 0 or hi > self.dac.code_max:
+            bad = lo if lo < 0 else hi
+            raise ValueError(f"DAC code {bad} outside 0..{self.dac.code_max}")
+        u = (self.dac.v_min + codes.astype(np.float64) * self.dac.lsb_v).tolist()
+        r_in, d_in, v_last = self._front_end(u)
+        r_arr = np.asarray(r_in)
+        d_arr = np.asarray(d_in) if self._inst != 0.0 else None
+        true_um = np.zeros(n_s)
+        sensed = np.zeros(n_s)
+        new_xi: list[complex] = []
+        for i, (lam, x0, gr, gd) in enumerate(zip(self._lam, self._xi, self._g_r, self._g_d)):
+            a = [1.0, -lam]
+            xs = lfilter([gr], a, r_arr.astype(complex), zi=[lam * x0])[0]
+            if d_arr is not None:
+                xs = xs + lfilter([gd], a, d_arr.astype(complex), zi=[0.0])[0]
+            true_um += (self._c_true[i] * xs).real
+            sensed += (self._c_sense[i] * xs).real
+            new_xi.append(complex(xs[-1]))
+        self._xi = new_xi
+        self.last_u_v = u[-1]
+        # delay line over history + this block
+        hist = np.concatenate([np.asarray(self._hist), sensed])
+        h0 = len(self._hist)
+        n, phi = self._delay_n, self._delay_phi
+        idx = np.arange(h0, h0 + n_s)
+        m = hist[idx - n] if phi == 0.0 else (1.0 - phi) * hist[idx - n] + phi * hist[idx - n - 1]
+        self._hist.extend(sensed[-self._hist.maxlen:].tolist())
+        noise = noise_block(self.seed, self._k, n_s, self._noise_sigma_um)
+        last_ci = (self._k + n_s - 1) // NOISE_CHUNK
+        self._k += n_s
+        adc_codes, sat = self.adc.convert_block((m + noise) * self._inv_um_per_v)
+        if self._chunk_index != last_ci:
+            self._chunk_index = -1  # step() reloads its chunk lazily
+        return TwinBlock(adc_codes, sat, true_um)
+
+    def _front_end(self, u: list[float]) -> tuple[list[float], list[float], float]:
+        """Amplifier and hysteresis, sample by sample (scalar loop)."""
+        amp_step = self.amplifier.step
+        update = self.preisach.update
+        split = self._split
+        r_out: list[float] = []
+        d_out: list[float] = []
+        ra = r_out.append
+        da = d_out.append
+        v = self.amplifier.v
+        for uk in u:
+            v = amp_step(uk)
+            r, d = split(update(v), v)
+            ra(r)
+            da(d)
+        return r_out, d_out, v
