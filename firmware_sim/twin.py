@@ -5,15 +5,17 @@ at a time.
 Timing convention: ``step(code)`` holds the code on the DAC for one sample period and returns
 the ADC conversion taken at the end of that period; ``time_s`` is then advanced by 1/f_s.
 
-The per-sample path (``step``) is pure-Python scalar arithmetic. ``run_block`` runs the
-nonlinear front end (amplifier, hysteresis) in a tight scalar loop and the linear section
-(relaxation, mechanics, sensor) with ``scipy.signal.lfilter`` mode by mode; both compute the
-same equations, so they agree to rounding (an ADC code may differ by one LSB).
+The per-sample path (``step``) is pure-Python scalar arithmetic. ``run_block`` vectorises the
+same equations: the amplifier as one first-order filter (sample by sample if its current
+limit is reached), the Preisach operator run by run between input reversals, and the linear
+section (relaxation, mechanics, sensor) with ``scipy.signal.lfilter`` mode by mode. Both paths
+agree to rounding (an ADC code may differ by one LSB at a rounding boundary).
 """
 
 from __future__ import annotations
 
 import math
+from operator import mul
 from collections import deque
 from dataclasses import dataclass
 from pathlib import Path
@@ -28,7 +30,7 @@ from firmware_sim.physics.lti import ModalZoh, StateSpace, cascade, modal_zoh
 from firmware_sim.physics.mechanics import mechanics_system
 from firmware_sim.physics.preisach import Preisach
 from firmware_sim.physics.relaxation import relaxation_system
-from firmware_sim.physics.sensor import NOISE_CHUNK, Adc, noise_block, noise_chunk
+from firmware_sim.physics.sensor import NOISE_CHUNK, NOISE_MASK, NOISE_SHIFT, Adc, noise_block, noise_chunk
 
 __all__ = ["Calibration", "Twin", "TwinBlock", "load_twin_params", "TwinParams", "TwinParamError"]
 
@@ -124,7 +126,7 @@ class Twin:
             adc_v_min=self.adc.v_min, adc_lsb_v=self.adc.lsb_v, sensor_um_per_v=s.um_per_v,
             amplifier_gain=a.gain, amplifier_v_out_min=a.v_out_min, amplifier_v_out_max=a.v_out_max)
         h = params.hysteresis
-        self._lat = list(h.lattice_um_per_v)
+        self._lat_rev = list(reversed(h.lattice_um_per_v))
         self._inst = h.lattice_instant_fraction
         self._offset = h.offset_um
         self.amplifier = Amplifier(a, self.dt_s, v0=0.0)
@@ -139,6 +141,11 @@ class Twin:
         self._c_true = [complex(v) for v in self.modal.out[0]]
         self._c_sense = [complex(v) for v in self.modal.out[1]]
         self._xi = [complex(v) for v in xi0]
+        # the per-sample path keeps real modes as floats (cheaper than complex arithmetic)
+        self._real = [i for i in range(len(self._lam)) if self.modal.is_real[i]]
+        self._cplx = [i for i in range(len(self._lam)) if i not in self._real]
+        self._unpack_modes()
+        self._packed = True
         # sensor delay: D = n + phi samples, history of sensed values s[k]
         delay = s.delay_s * self.sample_rate_hz
         self._delay_n = int(math.floor(delay + 1e-9))
@@ -153,18 +160,45 @@ class Twin:
         self.last_u_v = self.dac.volts(self.dac.code(0.0))
 
     # --- helpers -----------------------------------------------------------------------
+    def _unpack_modes(self) -> None:
+        """Split the modal state into float (real modes) and complex lists for ``step``."""
+        re_, cx = self._real, self._cplx
+        self._r_lam = [self._lam[i].real for i in re_]
+        self._r_gr = [self._g_r[i].real for i in re_]
+        self._r_gd = [self._g_d[i].real for i in re_]
+        self._r_cs = [self._c_sense[i].real for i in re_]
+        self._r_x = [self._xi[i].real for i in re_]
+        self._c_lam = [self._lam[i] for i in cx]
+        self._c_gr = [self._g_r[i] for i in cx]
+        self._c_gd = [self._g_d[i] for i in cx]
+        self._c_cs = [self._c_sense[i] for i in cx]
+        self._c_x = [self._xi[i] for i in cx]
+
+    def _pack_modes(self) -> None:
+        """Gather the split state of ``step`` back into the complex list (after steps)."""
+        xi = list(self._xi)
+        for i, x in zip(self._real, self._r_x):
+            xi[i] = complex(x)
+        for i, x in zip(self._cplx, self._c_x):
+            xi[i] = x
+        self._xi = xi
+        self._packed = True
+
     def _split(self, y_preisach: float, v: float) -> tuple[float, float]:
         """Static output -> (relaxing input r, instantaneous input d), µm."""
         lat = 0.0
-        vp = 1.0
-        for a in self._lat:
-            vp *= v
-            lat += a * vp
+        for a in self._lat_rev:  # Horner: Σ a_k v^k, k >= 1
+            lat = (lat + a) * v
         d = self._inst * lat
         return y_preisach + lat - d + self._offset, d
 
     def _sense_now(self) -> float:
         return sum(c * x for c, x in zip(self._c_sense, self._xi)).real
+
+    def _state(self) -> list[complex]:
+        if not self._packed:
+            self._pack_modes()
+        return self._xi
 
     @property
     def time_s(self) -> float:
@@ -177,7 +211,7 @@ class Twin:
     @property
     def true_position_um(self) -> float:
         """Noise-free, undelayed stage displacement now (µm) — the truth no bench can measure."""
-        return sum(c * x for c, x in zip(self._c_true, self._xi)).real
+        return sum(c * x for c, x in zip(self._c_true, self._state())).real
 
     @property
     def amplifier_output_v(self) -> float:
@@ -204,29 +238,38 @@ class Twin:
     # --- one sample ------------------------------------------------------------------------
     def step(self, dac_code: int) -> tuple[int, bool]:
         """Hold dac_code for one sample; return (ADC code, saturated) at its end."""
-        if not 0 <= dac_code <= self.dac.code_max:
-            raise ValueError(f"DAC code {dac_code} outside 0..{self.dac.code_max}")
-        u = self.dac.v_min + dac_code * self.dac.lsb_v
+        dac = self.dac
+        if not 0 <= dac_code <= dac.code_max:
+            raise ValueError(f"DAC code {dac_code} outside 0..{dac.code_max}")
+        u = dac.v_min + dac_code * dac.lsb_v
         self.last_u_v = u
         v = self.amplifier.step(u)
-        yp = self.preisach.update(v)
-        r, d = self._split(yp, v)
-        xi = [lam * x + gr * r + gd * d
-              for lam, x, gr, gd in zip(self._lam, self._xi, self._g_r, self._g_d)]
-        self._xi = xi
-        sensed = sum(c * x for c, x in zip(self._c_sense, xi)).real
+        r, d = self._split(self.preisach.update(v), v)
+        # linear section, modal form: x <- λ x + γ_r r (+ γ_d d); sensed = Re Σ c x
+        if d == 0.0:
+            rx = [lam * x + g * r for lam, x, g in zip(self._r_lam, self._r_x, self._r_gr)]
+            cx = [lam * x + g * r for lam, x, g in zip(self._c_lam, self._c_x, self._c_gr)]
+        else:
+            rx = [lam * x + g * r + h * d
+                  for lam, x, g, h in zip(self._r_lam, self._r_x, self._r_gr, self._r_gd)]
+            cx = [lam * x + g * r + h * d
+                  for lam, x, g, h in zip(self._c_lam, self._c_x, self._c_gr, self._c_gd)]
+        self._r_x = rx
+        self._c_x = cx
+        self._packed = False
+        sensed = sum(map(mul, self._r_cs, rx)) + sum(map(mul, self._c_cs, cx)).real
         hist = self._hist
         hist.append(sensed)
         n = self._delay_n
         phi = self._delay_phi
         m = hist[-1 - n] if phi == 0.0 else (1.0 - phi) * hist[-1 - n] + phi * hist[-2 - n]
         k = self._k
-        ci, off = divmod(k, NOISE_CHUNK)
+        self._k = k + 1
+        ci = k >> NOISE_SHIFT
         if ci != self._chunk_index:
             self._chunk = noise_chunk(self.seed, ci, self._noise_sigma_um).tolist()
             self._chunk_index = ci
-        self._k = k + 1
-        return self.adc.convert((m + self._chunk[off]) * self._inv_um_per_v)
+        return self.adc.convert((m + self._chunk[k & NOISE_MASK]) * self._inv_um_per_v)
 
     # --- a block of samples --------------------------------------------------------------
     def run_block(self, dac_codes: np.ndarray | list[int]) -> TwinBlock:
@@ -244,14 +287,13 @@ class Twin:
         if lo < 0 or hi > self.dac.code_max:
             bad = lo if lo < 0 else hi
             raise ValueError(f"DAC code {bad} outside 0..{self.dac.code_max}")
-        u = (self.dac.v_min + codes.astype(np.float64) * self.dac.lsb_v).tolist()
-        r_in, d_in, v_last = self._front_end(u)
-        r_arr = np.asarray(r_in)
-        d_arr = np.asarray(d_in) if self._inst != 0.0 else None
+        u = self.dac.v_min + codes.astype(np.float64) * self.dac.lsb_v
+        r_arr, d_full = self._front_end(u)
+        d_arr = d_full if self._inst != 0.0 else None
         true_um = np.zeros(n_s)
         sensed = np.zeros(n_s)
         new_xi: list[complex] = []
-        for i, (lam, x0, gr, gd) in enumerate(zip(self._lam, self._xi, self._g_r, self._g_d)):
+        for i, (lam, x0, gr, gd) in enumerate(zip(self._lam, self._state(), self._g_r, self._g_d)):
             a = [1.0, -lam]
             xs = lfilter([gr], a, r_arr.astype(complex), zi=[lam * x0])[0]
             if d_arr is not None:
@@ -260,7 +302,9 @@ class Twin:
             sensed += (self._c_sense[i] * xs).real
             new_xi.append(complex(xs[-1]))
         self._xi = new_xi
-        self.last_u_v = u[-1]
+        self._unpack_modes()
+        self._packed = True
+        self.last_u_v = float(u[-1])
         # delay line over history + this block
         hist = np.concatenate([np.asarray(self._hist), sensed])
         h0 = len(self._hist)
@@ -276,19 +320,12 @@ class Twin:
             self._chunk_index = -1  # step() reloads its chunk lazily
         return TwinBlock(adc_codes, sat, true_um)
 
-    def _front_end(self, u: list[float]) -> tuple[list[float], list[float], float]:
-        """Amplifier and hysteresis, sample by sample (scalar loop)."""
-        amp_step = self.amplifier.step
-        update = self.preisach.update
-        split = self._split
-        r_out: list[float] = []
-        d_out: list[float] = []
-        ra = r_out.append
-        da = d_out.append
-        v = self.amplifier.v
-        for uk in u:
-            v = amp_step(uk)
-            r, d = split(update(v), v)
-            ra(r)
-            da(d)
-        return r_out, d_out, v
+    def _front_end(self, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Amplifier and hysteresis over a block -> (relaxing input r, instantaneous input d)."""
+        v = self.amplifier.step_block(u)
+        yp = self.preisach.update_block(v)
+        lat = np.zeros_like(v)
+        for a in self._lat_rev:  # Horner, as in _split
+            lat = (lat + a) * v
+        d = self._inst * lat
+        return yp + lat - d + self._offset, d

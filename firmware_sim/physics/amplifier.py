@@ -14,6 +14,9 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
+from scipy.signal import lfilter
+
 from firmware_sim.params import AmplifierParams
 
 
@@ -47,4 +50,21 @@ class Amplifier:
             dv = -m
         v += dv
         self.v = v
+        return v
+
+    def step_block(self, u_v: np.ndarray) -> np.ndarray:
+        """``step`` over an array of held inputs; returns the output at the end of each sample.
+
+        The linear part runs as one first-order filter; if the current limit would be hit
+        anywhere, the block is run sample by sample instead (the limit is nonlinear).
+        """
+        t = np.clip(self.gain * np.asarray(u_v, dtype=float), self.v_lo, self.v_hi)
+        a = self.decay
+        v = lfilter([1.0 - a], [1.0, -a], t, zi=[a * self.v])[0]
+        dv = np.diff(np.concatenate([[self.v], v]))
+        if np.max(np.abs(dv), initial=0.0) > self.max_step_v:
+            v = np.array([self.step(x) for x in np.asarray(u_v, dtype=float).tolist()])
+            return v
+        if v.size:
+            self.v = float(v[-1])
         return v

@@ -2,30 +2,22 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 from firmware_sim.params import DacParams
 
 
-@dataclass(frozen=True)
 class Dac:
     """u = v_min + code·LSB, LSB = (v_max - v_min)/2**bits; codes 0 .. 2**bits - 1."""
 
-    bits: int
-    v_min: float
-    v_max: float
+    def __init__(self, bits: int, v_min: float, v_max: float) -> None:
+        self.bits = bits
+        self.v_min = v_min
+        self.v_max = v_max
+        self.lsb_v = (v_max - v_min) / (1 << bits)
+        self.code_max = (1 << bits) - 1
 
     @classmethod
     def from_params(cls, p: DacParams) -> Dac:
         return cls(p.bits, p.v_min, p.v_max)
-
-    @property
-    def lsb_v(self) -> float:
-        return (self.v_max - self.v_min) / (1 << self.bits)
-
-    @property
-    def code_max(self) -> int:
-        return (1 << self.bits) - 1
 
     def volts(self, code: int) -> float:
         """Output voltage (V) of a code; out-of-range codes are refused."""

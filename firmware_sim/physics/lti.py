@@ -60,6 +60,7 @@ class ModalZoh:
     gain: np.ndarray  # (k, m) complex: input gains
     out: np.ndarray  # (p, k) complex: output weights (conjugate pairs already doubled)
     feedthrough: np.ndarray  # (p, m) real
+    is_real: np.ndarray  # (k,) bool: real pole (its λ, gains and output weights are real)
 
     def steady_state(self, u: np.ndarray) -> np.ndarray:
         """Modal state at rest under the constant input u."""
@@ -86,4 +87,10 @@ def modal_zoh(ss: StateSpace, dt_s: float) -> ModalZoh:
     lam = np.exp(mu[idx] * dt_s)
     gain = ((lam - 1.0) / mu[idx])[:, None] * beta[idx]
     out = cv[:, idx] * np.array(scale)
-    return ModalZoh(lam=lam, gain=gain, out=out, feedthrough=np.asarray(ss.d, dtype=float))
+    is_real = np.array(scale) == 1.0
+    # a real pole has a real eigenvector: remove the rounding-level imaginary parts
+    lam[is_real] = lam[is_real].real
+    gain[is_real] = gain[is_real].real
+    out[:, is_real] = out[:, is_real].real
+    return ModalZoh(lam=lam, gain=gain, out=out, feedthrough=np.asarray(ss.d, dtype=float),
+                    is_real=is_real)

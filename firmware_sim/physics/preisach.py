@@ -25,6 +25,8 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 
+import numpy as np
+
 
 class Preisach:
     def __init__(self, weight_um: Sequence[float], center_v: Sequence[float],
@@ -37,6 +39,8 @@ class Preisach:
         self.ascending = True
         self.u = v_min
         self.y = 0.0
+        self._f_top = self._f(v_min)  # F_j at the input of the top of the stack
+        self._f_u = self._f(v_min)  # F_j at the present input
         self.update(min(max(v0, v_min), v_max))
 
     def everett(self, alpha: float, beta: float) -> float:
@@ -47,6 +51,11 @@ class Preisach:
             d = th((alpha - v) * inv_w) - th((beta - v) * inv_w)
             e += half_c * d * d
         return e
+
+    def _f(self, u: float) -> list[float]:
+        """F_j(u) for every term."""
+        th = math.tanh
+        return [th((u - v) * inv_w) for _, v, inv_w in self.terms]
 
     def update(self, u: float) -> float:
         """Move the input to u (V, actuator); returns the output (µm)."""
@@ -61,21 +70,93 @@ class Preisach:
             if not self.ascending:
                 stack.append((self.u, self.y))  # the turning point is a new minimum
                 self.ascending = True
+                self._f_top = self._f_u
             while len(stack) >= 4 and u >= stack[-2][0]:
                 del stack[-2:]  # wiped out: minimum and the maximum it hung from
-            um, ym = stack[-1]
-            y = ym + self.everett(u, um)
+                self._f_top = self._f(stack[-1][0])
+            sign = 1.0
         else:
             if self.ascending:
                 stack.append((self.u, self.y))  # the turning point is a new maximum
                 self.ascending = False
+                self._f_top = self._f_u
             while len(stack) >= 5 and u <= stack[-2][0]:
                 del stack[-2:]
-            uM, yM = stack[-1]
-            y = yM - self.everett(uM, u)
+                self._f_top = self._f(stack[-1][0])
+            sign = -1.0
+        # y = y_r ± E: Σ c_j/2 (F_j(u) - F_j(u_r))², F_j(u_r) cached for the top of the stack
+        th = math.tanh
+        fu = [th((u - v) * inv_w) for _, v, inv_w in self.terms]
+        e = 0.0
+        for (half_c, _, _), a, b in zip(self.terms, fu, self._f_top):
+            d = a - b
+            e += half_c * d * d
+        y = stack[-1][1] + sign * e
+        self._f_u = fu
         self.u = u
         self.y = y
         return y
+
+    def update_block(self, u: np.ndarray) -> np.ndarray:
+        """``update`` over an array: the same memory rules, vectorised on monotone runs.
+
+        The input is cut into maximal monotone runs; inside a run the output is
+        y_r ± E(u, u_r) from the top of the stack, and the stack only changes where the input
+        crosses a remembered extremum (found by binary search). Agrees with calling
+        ``update`` sample by sample to rounding (numpy's and math's tanh may differ by an ulp).
+        """
+        u = np.clip(np.asarray(u, dtype=float), self.v_min, self.v_max)
+        n = u.size
+        out = np.empty(n)
+        if n == 0:
+            return out
+        sgn = np.sign(np.diff(np.concatenate([[self.u], u])))
+        nz = np.flatnonzero(sgn)
+        if nz.size == 0:
+            out[:] = self.y
+            return out
+        # samples that do not move the input belong to the run they sit in
+        fill = np.zeros(n, dtype=np.int64)
+        fill[nz] = nz
+        np.maximum.accumulate(fill, out=fill)
+        direction = sgn[fill]
+        direction[: nz[0]] = 1.0 if self.ascending else -1.0
+        starts = np.concatenate([[0], np.flatnonzero(direction[1:] != direction[:-1]) + 1, [n]])
+        if starts.size > n // 16 + 2:  # short runs: the scalar loop is cheaper
+            return np.array([self.update(x) for x in u.tolist()])
+        terms = self.terms
+        stack = self.stack
+        for a, b in zip(starts[:-1], starts[1:]):
+            seg = u[a:b]
+            up = direction[a] > 0
+            if up != self.ascending:
+                stack.append((self.u, self.y))  # turning point
+                self.ascending = up
+                self._f_top = self._f_u
+            fseg = [np.tanh((seg - v) * inv_w) for _, v, inv_w in terms]
+            i = 0
+            while i < seg.size:
+                if up:
+                    thr = stack[-2][0] if len(stack) >= 4 else math.inf
+                    j = int(np.searchsorted(seg, thr, side="left")) if thr != math.inf else seg.size
+                else:
+                    thr = stack[-2][0] if len(stack) >= 5 else -math.inf
+                    j = int(np.searchsorted(-seg, -thr, side="left")) if thr != -math.inf else seg.size
+                j = max(j, i)
+                if j > i:
+                    e = np.zeros(j - i)
+                    for (half_c, _, _), fa, fb in zip(terms, fseg, self._f_top):
+                        d = fa[i:j] - fb
+                        e += half_c * d * d
+                    out[a + i: a + j] = stack[-1][1] + (e if up else -e)
+                    i = j
+                if i < seg.size:  # seg[i] passes the remembered extremum: wipe out
+                    del stack[-2:]
+                    self._f_top = self._f(stack[-1][0])
+            self.u = float(seg[-1])
+            self.y = float(out[b - 1])
+            self._f_u = [float(f[-1]) for f in fseg]
+        return out
 
     @property
     def depth(self) -> int:

@@ -12,13 +12,13 @@ noise depends only on (seed, k): one-at-a-time and block runs see the same seque
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 
 from firmware_sim.params import AdcParams
 
-NOISE_CHUNK = 1 << 16
+NOISE_SHIFT = 16
+NOISE_CHUNK = 1 << NOISE_SHIFT
+NOISE_MASK = NOISE_CHUNK - 1
 
 
 def noise_chunk(seed: int, index: int, sigma: float) -> np.ndarray:
@@ -38,29 +38,21 @@ def noise_block(seed: int, start: int, count: int, sigma: float) -> np.ndarray:
     return allv[off:off + count]
 
 
-@dataclass(frozen=True)
 class Adc:
     """Signed N-bit converter over [v_min, v_max)."""
 
-    bits: int
-    v_min: float
-    v_max: float
+    def __init__(self, bits: int, v_min: float, v_max: float) -> None:
+        self.bits = bits
+        self.v_min = v_min
+        self.v_max = v_max
+        self.lsb_v = (v_max - v_min) / (1 << bits)
+        self.code_min = -(1 << (bits - 1))
+        self.code_max = (1 << (bits - 1)) - 1
+        self._inv_lsb = 1.0 / self.lsb_v
 
     @classmethod
     def from_params(cls, p: AdcParams) -> Adc:
         return cls(p.bits, p.v_min, p.v_max)
-
-    @property
-    def lsb_v(self) -> float:
-        return (self.v_max - self.v_min) / (1 << self.bits)
-
-    @property
-    def code_min(self) -> int:
-        return -(1 << (self.bits - 1))
-
-    @property
-    def code_max(self) -> int:
-        return (1 << (self.bits - 1)) - 1
 
     def volts(self, code: int) -> float:
         return self.v_min + (code - self.code_min) * self.lsb_v
