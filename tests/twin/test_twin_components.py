@@ -194,3 +194,27 @@ def test_noise_is_indexed_by_sample_number() -> None:
     np.testing.assert_array_equal(a, np.concatenate([c0[-10:], c1[:10]]))
     assert not np.array_equal(noise_chunk(4, 0, 1.0), c0)
     assert np.std(c0) == pytest.approx(1.0, rel=0.02)
+
+
+def test_preisach_block_update_matches_sample_by_sample() -> None:
+    rng = np.random.default_rng(1)
+    t = np.arange(100_000) / 10_000
+    u = (40 * np.sin(2 * np.pi * 0.3 * t) * np.exp(-t / 5) + 30 + 10 * np.sin(2 * np.pi * 2.1 * t)
+         + np.repeat(rng.standard_normal(1000), 100))
+    a, b = _preisach(), _preisach()
+    ya = np.array([a.update(float(x)) for x in u])
+    yb = b.update_block(u)
+    np.testing.assert_allclose(yb, ya, atol=1e-12)
+    assert len(a.stack) == len(b.stack) and a.ascending == b.ascending
+    np.testing.assert_allclose([v for v, _ in a.stack], [v for v, _ in b.stack], atol=0)
+    # noisy input (short runs) takes the scalar path and agrees as well
+    w = 30 + rng.standard_normal(2000)
+    np.testing.assert_allclose(b.update_block(w), [a.update(float(x)) for x in w], atol=1e-12)
+
+
+def test_amplifier_block_matches_steps_with_and_without_current_limit() -> None:
+    dt = 1e-4
+    for u in (np.linspace(0.0, 2.0, 5000), np.concatenate([np.zeros(10), np.full(100, 12.0)])):
+        a, b = Amplifier(P.amplifier, dt), Amplifier(P.amplifier, dt)
+        np.testing.assert_allclose(b.step_block(u), [a.step(float(x)) for x in u], atol=1e-9)
+        assert a.v == pytest.approx(b.v, abs=1e-9)
