@@ -205,6 +205,8 @@ def _parse(doc: dict[str, Any]) -> TwinParams:
     _check(c["v_max"] > c["v_min"], "adc.v_max", "must exceed adc.v_min")
     _check(a["v_out_max"] > a["v_out_min"], "amplifier.v_out_max", "must exceed amplifier.v_out_min")
     _check(h["v_max"] > h["v_min"], "hysteresis.v_max", "must exceed hysteresis.v_min")
+    _check(h["v_min"] <= a["v_out_min"] and h["v_max"] >= a["v_out_max"], "hysteresis.v_min",
+           "the Preisach plane [v_min, v_max] must cover the amplifier's output range")
     nt = len(h["term_weight_um"])
     _check(len(h["term_center_v"]) == nt and len(h["term_width_v"]) == nt, "hysteresis.term_center_v",
            "term_weight_um, term_center_v and term_width_v must have the same length")

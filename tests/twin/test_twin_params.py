@@ -56,3 +56,10 @@ def test_unknown_bundled_name_and_invalid_toml(tmp_path: Path) -> None:
     bad.write_text("format = = 1\n")
     with pytest.raises(TwinParamError, match="not valid TOML"):
         load_twin_params(bad)
+
+
+def test_preisach_plane_must_cover_the_amplifier_rails() -> None:
+    d = copy.deepcopy(_doc())
+    d["hysteresis"]["v_max"] = 100.0
+    with pytest.raises(TwinParamError, match="hysteresis.v_min"):
+        parse_twin_params(d)
