@@ -30,7 +30,7 @@ from firmware_sim.physics.lti import ModalZoh, StateSpace, cascade, modal_zoh
 from firmware_sim.physics.mechanics import mechanics_system
 from firmware_sim.physics.preisach import Preisach
 from firmware_sim.physics.relaxation import relaxation_system
-from firmware_sim.physics.sensor import NOISE_CHUNK, NOISE_MASK, NOISE_SHIFT, Adc, noise_block, noise_chunk
+from firmware_sim.physics.sensor import NOISE_MASK, NOISE_SHIFT, Adc, noise_block, noise_chunk
 
 __all__ = ["Calibration", "Twin", "TwinBlock", "load_twin_params", "TwinParams", "TwinParamError"]
 
@@ -105,7 +105,7 @@ def plant_linear_system(p: TwinParams) -> StateSpace:
 class Twin:
     """The emulated bench. ``seed`` makes the run bit-for-bit repeatable."""
 
-    def __init__(self, params: TwinParams | str, sample_rate_hz: float, seed: int = 0) -> None:
+    def __init__(self, params: TwinParams | str | Path, sample_rate_hz: float, seed: int = 0) -> None:
         if isinstance(params, (str, Path)):
             params = load_twin_params(params)
         if not (isinstance(sample_rate_hz, (int, float)) and 1_000 <= sample_rate_hz <= 200_000):
@@ -239,6 +239,10 @@ class Twin:
     def step(self, dac_code: int) -> tuple[int, bool]:
         """Hold dac_code for one sample; return (ADC code, saturated) at its end."""
         dac = self.dac
+        if type(dac_code) is not int:  # numpy integers would make the whole path numpy scalars
+            if isinstance(dac_code, bool) or not isinstance(dac_code, (int, np.integer)):
+                raise ValueError(f"DAC code must be an integer, got {dac_code!r}")
+            dac_code = int(dac_code)
         if not 0 <= dac_code <= dac.code_max:
             raise ValueError(f"DAC code {dac_code} outside 0..{dac.code_max}")
         u = dac.v_min + dac_code * dac.lsb_v
@@ -313,11 +317,8 @@ class Twin:
         m = hist[idx - n] if phi == 0.0 else (1.0 - phi) * hist[idx - n] + phi * hist[idx - n - 1]
         self._hist.extend(sensed[-self._hist.maxlen:].tolist())
         noise = noise_block(self.seed, self._k, n_s, self._noise_sigma_um)
-        last_ci = (self._k + n_s - 1) // NOISE_CHUNK
         self._k += n_s
         adc_codes, sat = self.adc.convert_block((m + noise) * self._inv_um_per_v)
-        if self._chunk_index != last_ci:
-            self._chunk_index = -1  # step() reloads its chunk lazily
         return TwinBlock(adc_codes, sat, true_um)
 
     def _front_end(self, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -78,6 +78,10 @@ def test_bad_input_is_refused() -> None:
     tw = Twin(P, 10_000, seed=0)
     with pytest.raises(ValueError, match="65536"):
         tw.step(65536)
+    with pytest.raises(ValueError, match="integer"):
+        tw.step(1.5)  # type: ignore[arg-type]
+    assert tw.step(np.int64(30000)) == Twin(P, 10_000, seed=0).step(30000)
+    tw = Twin(P, 10_000, seed=0)
     with pytest.raises(ValueError, match="-1"):
         tw.run_block(np.array([0, -1]))
     with pytest.raises(ValueError, match="integers"):
