@@ -114,7 +114,7 @@ def fig3_4(p: TwinParams, seed: int, out: Path) -> Path:
         y = rec.y_um - np.polyval(np.polyfit(t, rec.y_um, 2), t)
         f = np.fft.rfftfreq(n, 1 / fs)
         h = np.fft.rfft(y) / np.fft.rfft(u - off)
-        edges = np.arange(20.0, 12_800.0, 20.0)
+        edges = np.arange(20.0, 9_000.0, 20.0)  # above ~9 kHz the response is under the noise
         hb = np.array([h[(f >= e) & (f < e + 20.0)].mean() for e in edges])
         fc = edges + 10.0
         ag.semilogx(fc, 20 * np.log10(np.abs(hb)), lw=0.8, label=f"offset {off:g} V")

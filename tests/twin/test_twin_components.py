@@ -218,3 +218,22 @@ def test_amplifier_block_matches_steps_with_and_without_current_limit() -> None:
         a, b = Amplifier(P.amplifier, dt), Amplifier(P.amplifier, dt)
         np.testing.assert_allclose(b.step_block(u), [a.step(float(x)) for x in u], atol=1e-9)
         assert a.v == pytest.approx(b.v, abs=1e-9)
+
+
+def test_modes_above_nyquist_are_sampled_exactly() -> None:
+    """At 10 kHz the 5.1/5.8 kHz modes lie above Nyquist; the samples still equal the
+    continuous step response at the sample instants (exact ZOH, no sub-stepping needed)."""
+    fs = 10_000.0
+    m = modal_zoh(mechanics_system(P.mechanics), 1 / fs)
+    x = np.zeros(m.lam.size, dtype=complex)
+    got = []
+    for _ in range(200):
+        x = m.lam * x + m.gain[:, 0]
+        got.append((m.out[0] @ x).real)
+    t = np.arange(1, 201) / fs
+    want = np.zeros_like(t)
+    for f, z, r in zip(P.mechanics.mode_hz, P.mechanics.damping, P.mechanics.residue):
+        w = 2 * np.pi * f
+        wd = w * np.sqrt(1 - z * z)
+        want += r * (1 - np.exp(-z * w * t) * (np.cos(wd * t) + z / np.sqrt(1 - z * z) * np.sin(wd * t)))
+    np.testing.assert_allclose(got, want, atol=1e-12)
