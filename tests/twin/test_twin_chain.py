@@ -101,3 +101,23 @@ def test_calibration_helpers_round_trip() -> None:
     assert tw.dac_volts(tw.dac_code(1.5)) == pytest.approx(1.5, abs=cal.dac_lsb_v)
     assert tw.adc_um(0) == 0.0 and tw.adc_volts(cal.adc_code_max) == pytest.approx(10.0, abs=1e-3)
     assert cal.amplifier_gain == 10.0
+
+
+def test_a_second_stage_file_with_other_part_counts_runs() -> None:
+    """Another stage: one Preisach term, three relaxation terms, one mode, an instantaneous
+    lattice share; step and run_block still agree and a held input settles on the static curve."""
+    import dataclasses
+
+    h = dataclasses.replace(P.hysteresis, term_weight_um=(10.0,), term_center_v=(40.0,),
+                            term_width_v=(80.0,), lattice_um_per_v=(0.1,),
+                            lattice_instant_fraction=0.3, offset_um=0.0)
+    r = dataclasses.replace(P.relaxation, tau_s=(2e-4, 3e-3, 1.0), weight=(0.8, 0.15, 0.05))
+    m = dataclasses.replace(P.mechanics, mode_hz=(8000.0,), damping=(0.05,), residue=(1.0,))
+    p2 = dataclasses.replace(P, name="other", hysteresis=h, relaxation=r, mechanics=m)
+    a, b = Twin(p2, 20_000, seed=3), Twin(p2, 20_000, seed=3)
+    codes = _codes(a, 8000)
+    sa = np.array([a.step(int(c))[0] for c in codes])
+    sb = b.run_block(codes).adc_codes
+    assert np.count_nonzero(sa != sb) <= 5 and np.abs(sa - sb).max() <= 1
+    held = b.run_block(np.full(200_000, b.dac_code(3.0)))  # 10 s: 10 time constants of the slowest
+    assert held.true_um[-1] == pytest.approx(b.static_output_um(), abs=1e-4)
