@@ -157,6 +157,7 @@ class Twin:
         self._k = 0  # samples taken
         self._chunk_index = -1
         self._chunk: list[float] = []
+        self._noise_cache: dict[int, np.ndarray] = {}
         self.last_u_v = self.dac.volts(self.dac.code(0.0))
 
     # --- helpers -----------------------------------------------------------------------
@@ -271,7 +272,10 @@ class Twin:
         self._k = k + 1
         ci = k >> NOISE_SHIFT
         if ci != self._chunk_index:
-            self._chunk = noise_chunk(self.seed, ci, self._noise_sigma_um).tolist()
+            arr = self._noise_cache.get(ci)
+            if arr is None:
+                arr = noise_chunk(self.seed, ci, self._noise_sigma_um)
+            self._chunk = arr.tolist()
             self._chunk_index = ci
         return self.adc.convert((m + self._chunk[k & NOISE_MASK]) * self._inv_um_per_v)
 
@@ -298,10 +302,8 @@ class Twin:
         sensed = np.zeros(n_s)
         new_xi: list[complex] = []
         for i, (lam, x0, gr, gd) in enumerate(zip(self._lam, self._state(), self._g_r, self._g_d)):
-            a = [1.0, -lam]
-            xs = lfilter([gr], a, r_arr.astype(complex), zi=[lam * x0])[0]
-            if d_arr is not None:
-                xs = xs + lfilter([gd], a, d_arr.astype(complex), zi=[0.0])[0]
+            drive = gr * r_arr if d_arr is None else gr * r_arr + gd * d_arr
+            xs = lfilter([1.0], [1.0, -lam], drive, zi=[lam * x0])[0]
             true_um += (self._c_true[i] * xs).real
             sensed += (self._c_sense[i] * xs).real
             new_xi.append(complex(xs[-1]))
@@ -316,7 +318,7 @@ class Twin:
         idx = np.arange(h0, h0 + n_s)
         m = hist[idx - n] if phi == 0.0 else (1.0 - phi) * hist[idx - n] + phi * hist[idx - n - 1]
         self._hist.extend(sensed[-self._hist.maxlen:].tolist())
-        noise = noise_block(self.seed, self._k, n_s, self._noise_sigma_um)
+        noise = noise_block(self.seed, self._k, n_s, self._noise_sigma_um, self._noise_cache)
         self._k += n_s
         adc_codes, sat = self.adc.convert_block((m + noise) * self._inv_um_per_v)
         return TwinBlock(adc_codes, sat, true_um)

@@ -65,6 +65,13 @@ class Preisach:
             u = self.v_min
         if u == self.u:
             return self.y
+        th = math.tanh
+        return self._advance(u, [th((u - v) * inv_w) for _, v, inv_w in self.terms])
+
+    def _advance(self, u: float, fu: list[float]) -> float:
+        """Memory update to the (clamped) input u, whose F_j(u) are fu."""
+        if u == self.u:
+            return self.y
         stack = self.stack
         if u > self.u:
             if not self.ascending:
@@ -85,8 +92,6 @@ class Preisach:
                 self._f_top = self._f(stack[-1][0])
             sign = -1.0
         # y = y_r ± E: Σ c_j/2 (F_j(u) - F_j(u_r))², F_j(u_r) cached for the top of the stack
-        th = math.tanh
-        fu = [th((u - v) * inv_w) for _, v, inv_w in self.terms]
         e = 0.0
         for (half_c, _, _), a, b in zip(self.terms, fu, self._f_top):
             d = a - b
@@ -104,12 +109,15 @@ class Preisach:
         y_r ± E(u, u_r) from the top of the stack, and the stack only changes where the input
         crosses a remembered extremum (found by binary search). Agrees with calling
         ``update`` sample by sample to rounding (numpy's and math's tanh may differ by an ulp).
+        F_j(u) is always numpy's tanh here, so the result does not depend on how a signal is
+        cut into blocks, whichever path a block takes.
         """
         u = np.clip(np.asarray(u, dtype=float), self.v_min, self.v_max)
         n = u.size
         out = np.empty(n)
         if n == 0:
             return out
+        f_all = [np.tanh((u - v) * inv_w) for _, v, inv_w in self.terms]
         sgn = np.sign(np.diff(np.concatenate([[self.u], u])))
         nz = np.flatnonzero(sgn)
         if nz.size == 0:
@@ -123,7 +131,9 @@ class Preisach:
         direction[: nz[0]] = 1.0 if self.ascending else -1.0
         starts = np.concatenate([[0], np.flatnonzero(direction[1:] != direction[:-1]) + 1, [n]])
         if starts.size > n // 16 + 2:  # short runs: the scalar loop is cheaper
-            return np.array([self.update(x) for x in u.tolist()])
+            adv = self._advance
+            fl = [f.tolist() for f in f_all]
+            return np.array([adv(x, list(fs)) for x, *fs in zip(u.tolist(), *fl)])
         terms = self.terms
         stack = self.stack
         for a, b in zip(starts[:-1], starts[1:]):
@@ -133,7 +143,7 @@ class Preisach:
                 stack.append((self.u, self.y))  # turning point
                 self.ascending = up
                 self._f_top = self._f_u
-            fseg = [np.tanh((seg - v) * inv_w) for _, v, inv_w in terms]
+            fseg = [f[a:b] for f in f_all]
             i = 0
             while i < seg.size:
                 if up:

@@ -27,13 +27,23 @@ def noise_chunk(seed: int, index: int, sigma: float) -> np.ndarray:
     return rng.standard_normal(NOISE_CHUNK) * sigma
 
 
-def noise_block(seed: int, start: int, count: int, sigma: float) -> np.ndarray:
-    """Noise of samples start .. start+count-1."""
-    first, last = start // NOISE_CHUNK, (start + count - 1) // NOISE_CHUNK
+def noise_block(seed: int, start: int, count: int, sigma: float,
+                cache: dict[int, np.ndarray] | None = None) -> np.ndarray:
+    """Noise of samples start .. start+count-1; ``cache`` keeps recently drawn chunks."""
     if count <= 0:
         return np.zeros(0)
-    parts = [noise_chunk(seed, i, sigma) for i in range(first, last + 1)]
-    allv = np.concatenate(parts)
+    first, last = start // NOISE_CHUNK, (start + count - 1) // NOISE_CHUNK
+    parts = []
+    for i in range(first, last + 1):
+        chunk = cache.get(i) if cache is not None else None
+        if chunk is None:
+            chunk = noise_chunk(seed, i, sigma)
+            if cache is not None:
+                if len(cache) >= 4:
+                    del cache[min(cache)]
+                cache[i] = chunk
+        parts.append(chunk)
+    allv = parts[0] if len(parts) == 1 else np.concatenate(parts)
     off = start - first * NOISE_CHUNK
     return allv[off:off + count]
 

@@ -43,11 +43,14 @@ def test_step_and_run_block_agree(fs: int) -> None:
 
 def test_seed_makes_runs_repeatable_and_blocks_compose() -> None:
     codes = _codes(Twin(P, 20_000), 150_000)  # crosses noise chunk boundaries
+    codes[90_000:90_050] = Twin(P, 20_000).dac_code(11.0)  # a jump the current limit slows
     one = Twin(P, 20_000, seed=5).run_block(codes)
     tw = Twin(P, 20_000, seed=5)
-    parts = [tw.run_block(codes[i:i + 40_000]) for i in range(0, codes.size, 40_000)]
-    assert np.array_equal(one.adc_codes, np.concatenate([p.adc_codes for p in parts]))
-    np.testing.assert_allclose(one.true_um, np.concatenate([p.true_um for p in parts]), atol=1e-9)
+    cuts = [0, 7, 1000, 1001, 33_333, 65_536, 90_010, 90_049, 120_000, codes.size]
+    parts = [tw.run_block(codes[a:b]) for a, b in zip(cuts[:-1], cuts[1:])]
+    # however a signal is cut into blocks, the codes and the truth are bit-identical
+    np.testing.assert_array_equal(one.adc_codes, np.concatenate([p.adc_codes for p in parts]))
+    np.testing.assert_array_equal(one.true_um, np.concatenate([p.true_um for p in parts]))
     again = Twin(P, 20_000, seed=5).run_block(codes)
     assert np.array_equal(one.adc_codes, again.adc_codes)
     other = Twin(P, 20_000, seed=6).run_block(codes)

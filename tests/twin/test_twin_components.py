@@ -216,8 +216,8 @@ def test_amplifier_block_matches_steps_with_and_without_current_limit() -> None:
     dt = 1e-4
     for u in (np.linspace(0.0, 2.0, 5000), np.concatenate([np.zeros(10), np.full(100, 12.0)])):
         a, b = Amplifier(P.amplifier, dt), Amplifier(P.amplifier, dt)
-        np.testing.assert_allclose(b.step_block(u), [a.step(float(x)) for x in u], atol=1e-9)
-        assert a.v == pytest.approx(b.v, abs=1e-9)
+        np.testing.assert_array_equal(b.step_block(u), [a.step(float(x)) for x in u])  # same arithmetic
+        assert a.v == b.v
 
 
 def test_modes_above_nyquist_are_sampled_exactly() -> None:
