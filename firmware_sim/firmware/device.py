@@ -1,0 +1,156 @@
+"""The byte face of the emulated bridge: frames in, frames out (the ByteDevice contract).
+
+Servers (pty, TCP, emulated USB) only move bytes through :class:`FramedDevice`; every
+message rule of docs/protocol.md is applied here and in ``core.py``.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+import numpy as np
+
+from piezo_hil.protocol import messages as m
+from piezo_hil.protocol.framing import FrameDecoder, encode_frame
+from piezo_hil.protocol.messages import Err, Msg
+
+from .core import BlockOut, BridgeFirmware, DeviceError, Sample
+
+_SAMPLE = m.SAMPLE.pack
+_SAMPLE_T = m.SAMPLE_TRUTH.pack
+_SERVO_OUT = m.SERVO_OUT.unpack
+_ACK = m.ACK.pack
+_REQUESTS = frozenset(int(t) for t in m.REQUEST_SIZES)
+
+
+class FramedDevice:
+    """A :class:`BridgeFirmware` behind COBS/CRC framing. Implements ``ByteDevice``."""
+
+    def __init__(self, core: BridgeFirmware) -> None:
+        self.core = core
+        self.decoder = FrameDecoder()
+        self._tx_seq = 0           # device counter for unsolicited frames
+        self._seen_bad = 0
+
+    # ---------------------------------------------------------------- ByteDevice
+    def receive(self, data: bytes, now_s: float) -> bytes:
+        core = self.core
+        out: list[bytes] = []
+        for fr in self.decoder.feed(data):
+            core.touch(now_s)
+            try:
+                out.append(self._handle(fr.msg_type, fr.seq, fr.payload, now_s))
+            except DeviceError as e:
+                core.last_error = e.code
+                core.n["errors_replied"] += 1
+                out.append(encode_frame(Msg.ERROR, fr.seq, m.ERROR.pack(
+                    int(e.code), fr.msg_type, int(core.state), int(core.fault), e.detail & 0xFFFF)))
+        self._sync_bad()
+        if core.realtime:
+            core.advance(now_s)
+        self._drain(out)
+        return b"".join(out)
+
+    def poll(self, now_s: float) -> bytes:
+        self.core.advance(now_s)
+        out: list[bytes] = []
+        self._drain(out)
+        return b"".join(out)
+
+    def poll_interval_s(self) -> float:
+        return self.core.poll_interval_s(time.monotonic())
+
+    def link_lost(self, now_s: float) -> None:
+        self.core.link_lost(now_s)
+        self.core.outbox.clear()     # nobody to tell
+        self.decoder.reset()
+
+    # ---------------------------------------------------------------- internals
+    def _sync_bad(self) -> None:
+        c = self.decoder.counts
+        if c.bad != self._seen_bad:
+            self._seen_bad = c.bad
+            n = self.core.n
+            n["crc_errors"] = c.crc
+            n["framing_errors"] = c.framing + c.short + c.length
+            n["oversize_frames"] = c.oversize
+            self.core.last_error = {"crc": Err.CRC, "oversize": Err.OVERSIZE}.get(
+                self.decoder.last_error, Err.FRAMING)
+
+    def _drain(self, out: list[bytes]) -> None:
+        box = self.core.outbox
+        if not box:
+            return
+        for kind, seq, content in box:
+            if seq is None:
+                seq = self._tx_seq
+                self._tx_seq = (self._tx_seq + 1) & 0xFF
+            if kind == Msg.SAMPLE:
+                out.append(encode_frame(Msg.SAMPLE, seq, self._sample(content)))
+            elif kind == Msg.BLOCK:
+                out.append(encode_frame(Msg.BLOCK, seq, self._block(content)))
+            elif kind == Msg.FAULT:
+                fault, tick, detail = content
+                out.append(encode_frame(Msg.FAULT, seq, m.FAULT.pack(
+                    fault, int(self.core.state), tick & 0xFFFFFFFF, detail)))
+        box.clear()
+
+    def _sample(self, s: Sample) -> bytes:
+        if self.core._truth_on:
+            return _SAMPLE_T(s.tick & 0xFFFFFFFF, s.adc, s.applied, s.flags, s.truth_um)
+        return _SAMPLE(s.tick & 0xFFFFFFFF, s.adc, s.applied, s.flags)
+
+    def _block(self, b: BlockOut) -> bytes:
+        return m.encode_block(b.block_id, b.first_tick, b.fifo_level, b.flags_or,
+                              b.adc.astype("<u2").tobytes(), b.flags.tobytes(),
+                              None if b.truth is None else b.truth.astype("<f4").tobytes())
+
+    def _handle(self, t: int, seq: int, p: bytes, now: float) -> bytes:
+        core = self.core
+        if t not in _REQUESTS:
+            raise DeviceError(Err.UNKNOWN_TYPE, t, f"unknown message type 0x{t:02x}")
+        size = m.REQUEST_SIZES[t]
+        if size is not None and len(p) != size:
+            raise DeviceError(Err.LENGTH, size, f"{Msg(t).name} payload must be {size} bytes")
+        if t == Msg.SERVO_OUT:                      # the hot path first
+            tick, code = _SERVO_OUT(p)
+            s = core.servo_out(self._unwrap(tick), code, now)
+            return b"" if s is None else encode_frame(Msg.SAMPLE, seq, self._sample(s))
+        if t == Msg.STREAM:
+            if len(p) < m.STREAM_HEAD.size:
+                raise DeviceError(Err.LENGTH, m.STREAM_HEAD.size, "STREAM shorter than its header")
+            block_id, n, flags = m.STREAM_HEAD.unpack_from(p, 0)
+            if len(p) != m.STREAM_HEAD.size + 2 * n:
+                raise DeviceError(Err.LENGTH, n, f"STREAM says {n} samples, carries {len(p)} bytes")
+            codes = np.frombuffer(p, dtype="<u2", count=n, offset=m.STREAM_HEAD.size).astype(np.int64)
+            b = core.stream(seq, block_id, codes, flags, now)
+            return b"" if b is None else encode_frame(Msg.BLOCK, seq, self._block(b))
+        if t == Msg.HELLO:
+            (ver,) = m.HELLO.unpack(p)
+            return encode_frame(Msg.HELLO_ACK, seq, m.encode_device_info(core.hello(ver, now)))
+        if t == Msg.CONFIGURE:
+            c = core.configure(m.decode_config(p), now)
+            return encode_frame(Msg.CONFIG_ACK, seq, m.encode_config(c))
+        if t == Msg.SERVO_BEGIN:
+            s = core.servo_begin(now)
+            return encode_frame(Msg.SAMPLE, seq, self._sample(s))
+        if t == Msg.STATUS_REQ:
+            return encode_frame(Msg.STATUS, seq, m.encode_status(core.status()))
+        if t == Msg.PING:
+            return encode_frame(Msg.PONG, seq, p)
+        fn: Any = {Msg.ARM: core.arm, Msg.DISARM: core.disarm, Msg.SERVO_END: core.servo_end,
+                   Msg.CLEAR_FAULT: core.clear_fault}[Msg(t)]
+        state = fn(now)
+        return encode_frame(Msg.ACK, seq, _ACK(t, int(state)))
+
+    def _unwrap(self, tick32: int) -> int:
+        """Wire ticks are u32; extend to the device's full count around the latest sample."""
+        ref = self.core._servo_tick
+        if ref < 0:
+            return tick32
+        d = (tick32 - ref) & 0xFFFFFFFF
+        if d >= 0x80000000:
+            d -= 0x100000000
+        return ref + d
+

@@ -1,0 +1,250 @@
+"""A bridge over any byte Transport: the host side of docs/protocol.md's framing.
+
+Used by ``serial://`` and ``socket://`` (pyserial), ``usb://`` (pyusb) and ``twin+framed://``
+(the in-process loop). Requests carry a sequence number the reply echoes; a reply with the
+wrong sequence number is a stale answer to an earlier request and is dropped and counted.
+"""
+
+from __future__ import annotations
+
+import time
+from collections import deque
+from typing import Protocol
+
+import numpy as np
+
+from piezo_hil.errors import BridgeConnectionError, BridgeTimeoutError, ProtocolError
+from piezo_hil.protocol import messages as m
+from piezo_hil.protocol.framing import PROTOCOL_VERSION, Frame, FrameDecoder, encode_frame
+from piezo_hil.protocol.messages import Cap, DeviceInfo, Msg, StreamFlag, WireConfig
+
+from .base import BlockReplyArrays, device_error, fault_error
+
+_SERVO_OUT = m.SERVO_OUT.pack
+_SAMPLE = m.SAMPLE.unpack
+_SAMPLE_T = m.SAMPLE_TRUTH.unpack
+_NAN = float("nan")
+
+
+class Transport(Protocol):
+    def write(self, data: bytes) -> None: ...
+    def read(self, timeout_s: float) -> bytes: ...
+    def close(self) -> None: ...
+
+
+class FramedLink:
+    """Message-level calls over a byte transport (implements ``hal.base.Link``)."""
+
+    def __init__(self, transport: Transport, timeout_s: float = 1.0) -> None:
+        self.t = transport
+        self.timeout_s = timeout_s
+        self.dec = FrameDecoder()
+        self._frames: deque[Frame] = deque()
+        self._seq = 0
+        self._block_id = 0
+        self.info: DeviceInfo | None = None
+        self.realtime = False
+        self._truth = False
+        self._wire: WireConfig | None = None
+        self._last_truth: float | None = None
+        self.stale_replies = 0       # replies whose seq matched no outstanding request
+        self.faults_seen: list[int] = []
+        self._closed = False
+        self._tick_ref = 0
+
+    # ------------------------------------------------------------------ low level
+    def _send(self, t: int, payload: bytes = b"") -> int:
+        seq = self._seq
+        self._seq = (seq + 1) & 0xFF
+        try:
+            self.t.write(encode_frame(t, seq, payload))
+        except BridgeConnectionError as e:
+            raise BridgeConnectionError(self._lost_text(Msg(t).name, str(e))) from e
+        return seq
+
+    def _next(self, deadline: float, what: str) -> Frame:
+        frames = self._frames
+        while not frames:
+            left = deadline - time.monotonic()
+            if left <= 0:
+                raise BridgeTimeoutError(f"{what}: no answer from the bridge within {self.timeout_s:g} s. "
+                                         + self._safety_note())
+            try:
+                data = self.t.read(left)
+            except BridgeConnectionError as e:
+                raise BridgeConnectionError(self._lost_text(what, str(e))) from e
+            if data:
+                frames.extend(self.dec.feed(data))
+        return frames.popleft()
+
+    def _lost_text(self, what: str, why: str) -> str:
+        return f"{what}: link to the bridge lost ({why}). " + self._safety_note()
+
+    def _safety_note(self) -> str:
+        w, i = self._wire, self.info
+        if w is None or i is None:
+            return "The bridge was not armed."
+        safe_v = i.dac_v0 + w.safe_code * i.dac_v_per_code
+        return (f"If it was armed, its watchdog ({w.watchdog_us / 1e6:g} s) faults it and ramps the "
+                f"output to the safe {safe_v:.3f} V within {w.safe_ramp_us / 1e6:g} s.")
+
+    def _request(self, t: Msg, payload: bytes, expect: Msg, what: str, fault_raises: bool = True) -> Frame:
+        seq = self._send(t, payload)
+        deadline = time.monotonic() + self.timeout_s
+        while True:
+            fr = self._next(deadline, what)
+            if fr.seq == seq and fr.msg_type == expect:
+                return fr
+            self._other(fr, seq, what, fault_raises)
+
+    def _other(self, fr: Frame, seq: int, what: str, fault_raises: bool) -> None:
+        """A frame that is not the awaited reply: an error, a fault, or stale."""
+        if fr.msg_type == Msg.ERROR and fr.seq == seq:
+            if len(fr.payload) != m.ERROR.size:
+                raise ProtocolError(f"{what}: malformed ERROR reply ({len(fr.payload)} bytes)")
+            code, _req, state, fault, detail = m.ERROR.unpack(fr.payload)
+            raise device_error(code, what, state, fault, detail)
+        if fr.msg_type == Msg.FAULT:
+            fault = fr.payload[0] if fr.payload else 0
+            self.faults_seen.append(fault)
+            if fault_raises:
+                raise fault_error(fault, f"{what}: the bridge faulted")
+            return
+        self.stale_replies += 1
+
+    # ------------------------------------------------------------------ Link API
+    def hello(self) -> DeviceInfo:
+        fr = self._request(Msg.HELLO, m.HELLO.pack(PROTOCOL_VERSION), Msg.HELLO_ACK, "handshake", False)
+        try:
+            info = m.decode_device_info(fr.payload)
+        except Exception as e:
+            raise ProtocolError(f"handshake: malformed HELLO_ACK ({len(fr.payload)} bytes): {e}") from e
+        if info.protocol_version >> 8 != PROTOCOL_VERSION >> 8:
+            raise ProtocolError(f"handshake: bridge speaks protocol {info.protocol_version >> 8}.x, "
+                                f"host {PROTOCOL_VERSION >> 8}.x")
+        self.info = info
+        self.realtime = bool(info.capabilities & Cap.REALTIME)
+        return info
+
+    def configure(self, c: WireConfig) -> WireConfig:
+        fr = self._request(Msg.CONFIGURE, m.encode_config(c), Msg.CONFIG_ACK, "configure", False)
+        applied = m.decode_config(fr.payload)
+        self._wire = applied
+        self._truth = bool(applied.flags & m.ConfigFlag.REPORT_TRUTH)
+        return applied
+
+    def _cmd(self, t: Msg, what: str, fault_raises: bool = True) -> int:
+        fr = self._request(t, b"", Msg.ACK, what, fault_raises)
+        return m.ACK.unpack(fr.payload)[1]
+
+    def arm(self) -> int:
+        return self._cmd(Msg.ARM, "arm")
+
+    def disarm(self) -> int:
+        return self._cmd(Msg.DISARM, "disarm", False)
+
+    def clear_fault(self) -> int:
+        return self._cmd(Msg.CLEAR_FAULT, "clear_fault", False)
+
+    def servo_end(self) -> int:
+        return self._cmd(Msg.SERVO_END, "servo_end")
+
+    def status(self) -> m.Status:
+        fr = self._request(Msg.STATUS_REQ, b"", Msg.STATUS, "status", False)
+        return m.decode_status(fr.payload)
+
+    def ping(self, payload: bytes = b"") -> bytes:
+        return self._request(Msg.PING, payload, Msg.PONG, "ping", False).payload
+
+    def true_position_um(self) -> float | None:
+        return self._last_truth
+
+    def close(self) -> None:
+        if not self._closed:
+            self._closed = True
+            self.t.close()
+
+    # ------------------------------------------------------------------ streaming
+    def stream_blocks(self, blocks: list[np.ndarray], truth: bool) -> list[BlockReplyArrays]:
+        assert self.info is not None
+        cap = self.info.fifo_capacity
+        window = 4 if self.realtime else 2
+        inflight: deque[tuple[int, int]] = deque()     # (seq, n)
+        level = 0
+        out: list[BlockReplyArrays] = []
+        i, nb = 0, len(blocks)
+        while i < nb or inflight:
+            while i < nb and len(inflight) < window and level + len(blocks[i]) <= cap:
+                b = blocks[i]
+                payload = m.STREAM_HEAD.pack(self._block_id, len(b), StreamFlag.LAST if i == nb - 1 else 0) \
+                    + b.astype("<u2").tobytes()
+                self._block_id = (self._block_id + 1) & 0xFFFFFFFF
+                inflight.append((self._send(Msg.STREAM, payload), len(b)))
+                level += len(b)
+                i += 1
+            seq, n = inflight[0]
+            deadline = time.monotonic() + self.timeout_s + (n / self._rate() if self.realtime else 0.0)
+            while True:
+                fr = self._next(deadline, "stream")
+                if fr.msg_type == Msg.BLOCK and fr.seq == seq:
+                    break
+                if fr.msg_type == Msg.ERROR and any(fr.seq == s for s, _ in inflight):
+                    self._other(fr, fr.seq, "stream", True)
+                self._other(fr, -1, "stream", True)
+            inflight.popleft()
+            level -= n
+            try:
+                r = m.decode_block(fr.payload, truth)
+            except ValueError as e:
+                raise ProtocolError(f"stream: malformed BLOCK: {e}") from e
+            if r.flags and len(r.flags) != n:
+                raise ProtocolError(f"stream: BLOCK has {len(r.flags)} samples, block sent had {n}")
+            tr = None if r.truth is None else np.frombuffer(r.truth, dtype="<f4")
+            if tr is not None and len(tr):
+                self._last_truth = float(tr[-1])
+            out.append(BlockReplyArrays(r.first_tick, r.fifo_level, np.frombuffer(r.adc_codes, dtype="<u2"),
+                                        np.frombuffer(r.flags, dtype=np.uint8), tr))
+        return out
+
+    def _rate(self) -> float:
+        return float(self._wire.sample_rate_hz) if self._wire else 1.0
+
+    # ------------------------------------------------------------------ servo
+    def _decode_sample(self, p: bytes, ref: int) -> tuple[int, int, int, int, float]:
+        if self._truth:
+            t32, adc, applied, flags, truth = _SAMPLE_T(p)
+            self._last_truth = truth
+        else:
+            t32, adc, applied, flags = _SAMPLE(p)
+            truth = _NAN
+        d = (t32 - ref) & 0xFFFFFFFF
+        if d >= 0x80000000:
+            d -= 0x100000000
+        tick = ref + d
+        self._tick_ref = tick
+        return tick, adc, applied, flags, truth
+
+    def servo_begin(self) -> tuple[int, int, int, int, float]:
+        fr = self._request(Msg.SERVO_BEGIN, b"", Msg.SAMPLE, "servo_begin")
+        return self._decode_sample(fr.payload, self._tick_ref)
+
+    def servo_out(self, tick: int, code: int) -> tuple[int, int, int, int, float]:
+        seq = self._send(Msg.SERVO_OUT, _SERVO_OUT(tick & 0xFFFFFFFF, code))
+        deadline = time.monotonic() + self.timeout_s
+        while True:
+            fr = self._next(deadline, "servo_step")
+            if fr.msg_type == Msg.SAMPLE:
+                s = self._decode_sample(fr.payload, tick)
+                if s[0] > tick:
+                    break
+                self.stale_replies += 1
+                continue
+            self._other(fr, seq, "servo_step", True)
+        if self.realtime:
+            # the host fell behind if several samples queued up: answer the newest
+            data = self.t.read(0.0)
+            if data:
+                self._frames.extend(self.dec.feed(data))
+            while self._frames and self._frames[0].msg_type == Msg.SAMPLE:
+                s = self._decode_sample(self._frames.popleft().payload, s[0])
+        return s
