@@ -74,6 +74,7 @@ class BoardSpec:
     sensor_um0: float        # µm at sensor 0 V
     sensor_um_per_v: float
     max_rate_hz: int
+    min_rate_hz: int = 1000
     fifo_capacity: int = 4096
     max_block: int = 512
     power_on_code: int | None = None   # DAC code at power-on (default: the code nearest 0 V)
@@ -137,7 +138,8 @@ class BridgeFirmware:
         caps = (Cap.TRUTH if truth else 0) | (Cap.REALTIME if realtime else Cap.LOCKSTEP)
         self.info = DeviceInfo(
             PROTOCOL_VERSION, FIRMWARE_VERSION, board.vendor[:16], board.model[:16], board.serial[:16],
-            board.dac_bits, board.adc_bits, board.fifo_capacity, board.max_block, board.max_rate_hz,
+            board.dac_bits, board.adc_bits, board.fifo_capacity, board.max_block, board.min_rate_hz,
+            board.max_rate_hz,
             int(caps), board.dac_v0, board.dac_v_per_code, board.adc_v0, board.adc_v_per_code,
             board.sensor_um0, board.sensor_um_per_v)
         self.dac_max = (1 << board.dac_bits) - 1
@@ -217,7 +219,7 @@ class BridgeFirmware:
         self._guard(now_s, State.IDLE, State.CONFIGURED)
         b = self.board
         checks = (
-            1 <= c.sample_rate_hz <= b.max_rate_hz,
+            b.min_rate_hz <= c.sample_rate_hz <= b.max_rate_hz,
             c.u_min_code <= self.dac_max,
             c.u_min_code <= c.u_max_code <= self.dac_max,
             c.slew_q16 >= 1,

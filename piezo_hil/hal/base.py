@@ -73,6 +73,7 @@ class BridgeInfo:
     y_range_um: tuple[float, float]      # ADC codes 0 and max, in µm
     u_lsb_v: float
     y_lsb_um: float
+    min_rate_hz: int
     max_rate_hz: int
     fifo_capacity: int
     max_block: int
@@ -96,7 +97,7 @@ def info_from_device(url: str, d: DeviceInfo) -> BridgeInfo:
         vendor=d.vendor, model=d.model, serial=d.serial, dac_bits=d.dac_bits, adc_bits=d.adc_bits,
         u_range_v=(d.dac_v0, d.dac_v0 + d.dac_max_code * d.dac_v_per_code),
         y_range_um=(um0, um0 + d.adc_max_code * um_per_code),
-        u_lsb_v=d.dac_v_per_code, y_lsb_um=um_per_code, max_rate_hz=d.max_rate_hz,
+        u_lsb_v=d.dac_v_per_code, y_lsb_um=um_per_code, min_rate_hz=d.min_rate_hz, max_rate_hz=d.max_rate_hz,
         fifo_capacity=d.fifo_capacity, max_block=d.max_block,
         has_truth=bool(d.capabilities & Cap.TRUTH), realtime=bool(d.capabilities & Cap.REALTIME),
         raw=d)
@@ -264,8 +265,9 @@ class Bridge:
     def wire_config(self, cfg: BridgeConfig) -> WireConfig:
         """Validate ``cfg`` against this bridge and convert it to raw units (ConfigError names the key)."""
         i = self._info
-        if not isinstance(cfg.sample_rate_hz, int) or not 1 <= cfg.sample_rate_hz <= i.max_rate_hz:
-            raise ConfigError(f"sample_rate_hz={cfg.sample_rate_hz!r}: must be an integer in 1..{i.max_rate_hz}")
+        if not isinstance(cfg.sample_rate_hz, int) or not i.min_rate_hz <= cfg.sample_rate_hz <= i.max_rate_hz:
+            raise ConfigError(f"sample_rate_hz={cfg.sample_rate_hz!r}: must be an integer in "
+                              f"{i.min_rate_hz}..{i.max_rate_hz}")
         lo_v, hi_v = i.u_range_v
         for key in ("u_min_v", "u_max_v", "safe_v"):
             v = getattr(cfg, key)

@@ -130,6 +130,7 @@ class DeviceInfo:
     adc_bits: int
     fifo_capacity: int       # samples
     max_block: int           # samples per STREAM/BLOCK message
+    min_rate_hz: int
     max_rate_hz: int
     capabilities: int        # Cap bits
     dac_v0: float            # V at DAC code 0
@@ -148,13 +149,13 @@ class DeviceInfo:
         return (1 << self.adc_bits) - 1
 
 
-HELLO_ACK = struct.Struct("<HH16s16s16sBBHHIH6d")
+HELLO_ACK = struct.Struct("<HH16s16s16sBBHHIIH6d")
 
 
 def encode_device_info(i: DeviceInfo) -> bytes:
     return HELLO_ACK.pack(i.protocol_version, i.firmware_version, i.vendor.encode("ascii"),
                           i.model.encode("ascii"), i.serial.encode("ascii"), i.dac_bits, i.adc_bits,
-                          i.fifo_capacity, i.max_block, i.max_rate_hz, i.capabilities, i.dac_v0,
+                          i.fifo_capacity, i.max_block, i.min_rate_hz, i.max_rate_hz, i.capabilities, i.dac_v0,
                           i.dac_v_per_code, i.adc_v0, i.adc_v_per_code, i.sensor_um0, i.sensor_um_per_v)
 
 
