@@ -455,7 +455,8 @@ def fit_varpro(loop: OuterLoop, order: int = 4, max_samples: int = 20_000, refin
     q = np.array([scan[int(np.argmin(costs))], y0_guess, yr_guess])
     nfev = 0
     for _ in range(2):
-        sol = optimize.least_squares(lambda q_: project(q_, w)[1], q, method="lm",
+        sol = optimize.least_squares(lambda q_: project(q_, w)[1], q, method="trf",
+                                     bounds=([scan[0], -np.inf, -np.inf], [scan[-1], np.inf, np.inf]),
                                      x_scale=[1.0, 0.01 * scale, 0.01 * scale])
         q = sol.x
         nfev += int(sol.nfev)
@@ -506,14 +507,17 @@ def _decimate(loop: OuterLoop, max_samples: int) -> tuple[Array, Array, int]:
     if n <= max_samples:
         return loop.y_um, loop.u_v, loop.i_top
     f = int(math.ceil(n / max_samples))
-    parts_y, parts_u = [], []
-    for sl in (slice(0, loop.i_top), slice(loop.i_top, n)):
-        ys, us = loop.y_um[sl], loop.u_v[sl]
-        m = (ys.size // f) * f
-        parts_y.append(np.concatenate([ys[:m].reshape(-1, f).mean(axis=1), ys[m:].mean(keepdims=True)]
-                                      if m < ys.size else ys[:m].reshape(-1, f).mean(axis=1)))
-        parts_u.append(np.concatenate([us[:m].reshape(-1, f).mean(axis=1), us[m:].mean(keepdims=True)]
-                                      if m < us.size else us[:m].reshape(-1, f).mean(axis=1)))
+    parts_y: list[Array] = []
+    parts_u: list[Array] = []
+
+    def blocks(a: Array) -> Array:
+        m = (a.size // f) * f
+        head = a[:m].reshape(-1, f).mean(axis=1)
+        return np.concatenate([head, [a[m:].mean()]]) if m < a.size else head
+
+    for sl in (slice(0, loop.i_top + 1), slice(loop.i_top + 1, n)):
+        parts_y.append(blocks(loop.y_um[sl]))
+        parts_u.append(blocks(loop.u_v[sl]))
     i_top = parts_y[0].size - 1
     return np.concatenate(parts_y), np.concatenate(parts_u), i_top
 
