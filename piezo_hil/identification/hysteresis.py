@@ -204,48 +204,63 @@ def _segments(x_cmd: Array) -> list[tuple[int, int]]:
     return [(int(a), int(b)) for a, b in zip(starts, ends) if b > a]
 
 
-def hysteresis_width_um(x: ArrayLike, y_um: ArrayLike, x_cmd: ArrayLike | None = None, n_bins: int = 100) -> float:
+def hysteresis_width_um(x: ArrayLike, y_um: ArrayLike, x_cmd: ArrayLike | None = None, n_bins: int = 200) -> float:
     """Largest spread of y between branches at the same x (µm): the hysteresis of the thesis's figures.
 
     Branches are the monotone runs of x_cmd (the commanded input; default x).
-    Within each branch y is averaged in n_bins bins of x, so sensor noise does
-    not masquerade as hysteresis; the spread is taken over branches per bin.
+    Each branch is reduced to the means of (x, y) in n_bins bins of x — so
+    sensor noise does not masquerade as hysteresis — and interpolated on a
+    common grid inside its own x-range only; the spread is taken over the
+    branches that cover each grid point.
     """
     x = np.asarray(x, dtype=float)
     y = np.asarray(y_um, dtype=float)
     segs = _segments(np.asarray(x if x_cmd is None else x_cmd, dtype=float))
-    edges = np.linspace(float(np.min(x)), float(np.max(x)), n_bins + 1)
+    x_lo, x_hi = float(np.min(x)), float(np.max(x))
+    edges = np.linspace(x_lo, x_hi, n_bins + 1)
+    grid = 0.5 * (edges[:-1] + edges[1:])
     lo = np.full(n_bins, np.inf)
     hi = np.full(n_bins, -np.inf)
     count = np.zeros(n_bins, dtype=int)
     for a, b in segs:
         xs, ys = x[a:b + 1], y[a:b + 1]
         k = np.clip(np.searchsorted(edges, xs, side="right") - 1, 0, n_bins - 1)
-        sums = np.bincount(k, weights=ys, minlength=n_bins)
         cnt = np.bincount(k, minlength=n_bins)
         has = cnt > 0
-        mean = np.where(has, sums / np.maximum(cnt, 1), 0.0)
-        lo = np.where(has, np.minimum(lo, mean), lo)
-        hi = np.where(has, np.maximum(hi, mean), hi)
-        count += has
+        if has.sum() < 2:
+            continue
+        xm = np.bincount(k, weights=xs, minlength=n_bins)[has] / cnt[has]
+        ym = np.bincount(k, weights=ys, minlength=n_bins)[has] / cnt[has]
+        o = np.argsort(xm)
+        xm, ym = xm[o], ym[o]
+        inside = (grid >= xm[0]) & (grid <= xm[-1])
+        yi = np.interp(grid[inside], xm, ym)
+        lo[inside] = np.minimum(lo[inside], yi)
+        hi[inside] = np.maximum(hi[inside], yi)
+        count[inside] += 1
     both = count >= 2
     return float(np.max(hi[both] - lo[both])) if both.any() else 0.0
 
 
-def linearity_residual_um(x: ArrayLike, y_um: ArrayLike, n_bins: int = 100) -> float:
-    """Max deviation (µm) of the binned means of y from the least-squares line through (x, y).
+def linearity_residual_um(x: ArrayLike, y_um: ArrayLike, x_cmd: ArrayLike | None = None, n_bins: int = 200) -> float:
+    """Max deviation (µm) of y from the least-squares line through (x, y), branch by branch.
 
-    Binning in x, as in `hysteresis_width_um`, keeps sensor noise out of the figure.
+    Each branch (monotone run of x_cmd, default x) is reduced to bin means of
+    (x, y) first, as in `hysteresis_width_um`, so sensor noise stays out of it.
     """
     x = np.asarray(x, dtype=float)
     y = np.asarray(y_um, dtype=float)
     a, b = np.polyfit(x, y, 1)
     r = y - (a * x + b)
     edges = np.linspace(float(np.min(x)), float(np.max(x)), n_bins + 1)
-    k = np.clip(np.searchsorted(edges, x, side="right") - 1, 0, n_bins - 1)
-    cnt = np.bincount(k, minlength=n_bins)
-    mean = np.bincount(k, weights=r, minlength=n_bins)[cnt > 0] / cnt[cnt > 0]
-    return float(np.max(np.abs(mean)))
+    worst = 0.0
+    for s, e in _segments(np.asarray(x if x_cmd is None else x_cmd, dtype=float)):
+        k = np.clip(np.searchsorted(edges, x[s:e + 1], side="right") - 1, 0, n_bins - 1)
+        cnt = np.bincount(k, minlength=n_bins)
+        has = cnt > 0
+        mean = np.bincount(k, weights=r[s:e + 1], minlength=n_bins)[has] / cnt[has]
+        worst = max(worst, float(np.max(np.abs(mean))))
+    return worst
 
 
 def compensated_input_v(params: DahlParams, u_v: ArrayLike, y_um: ArrayLike,
@@ -329,7 +344,7 @@ def _report(params: DahlParams, loop: OuterLoop, method: str, yr: float, extra: 
         range_um=loop.range_um,
         hysteresis_before_um=hysteresis_width_um(loop.u_v, loop.y_um),
         hysteresis_after_um=hysteresis_width_um(v, loop.y_um, x_cmd=loop.u_v),
-        linearity_after_um=linearity_residual_um(v, loop.y_um),
+        linearity_after_um=linearity_residual_um(v, loop.y_um, x_cmd=loop.u_v),
         n_samples=int(loop.u_v.size), extra=extra)
 
 

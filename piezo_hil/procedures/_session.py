@@ -1,0 +1,131 @@
+"""Open-loop, hardware-timed playing of input waveforms through a Bridge.
+
+A session configures the bridge once, arms it, plays waveforms in chunks (so a
+progress callback sees the run advance and the recorder gets blocks), and keeps
+a continuous time axis across the waveforms it plays. The bridge's safe output
+is set to the session's hold voltage: configure and disarm ramp the output to
+it, so a session that ends where it holds leaves the hysteresis state alone.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from piezo_hil.errors import TrajectoryError
+from piezo_hil.hal import Bridge, BridgeConfig
+from piezo_hil.protocol.messages import SampleFlag
+
+from ._recorder import recorder
+
+Progress = Callable[[str, float], None]   # (phase, fraction done 0..1)
+
+
+@dataclass
+class Played:
+    """What one waveform produced: time from the session's start (s), input (V), output (µm)."""
+
+    t_s: np.ndarray
+    u_v: np.ndarray
+    y_um: np.ndarray
+    true_um: np.ndarray | None
+    saturated: int
+
+    def __len__(self) -> int:
+        return int(self.u_v.size)
+
+
+def ramp(a_v: float, b_v: float, rate_v_per_s: float, rate_hz: int) -> np.ndarray:
+    """Samples of a linear ramp from a (excluded) to b (included) at rate_v_per_s."""
+    if not rate_v_per_s > 0:
+        raise TrajectoryError(f"ramp rate must be > 0 V/s, got {rate_v_per_s!r}")
+    n = max(1, int(round(abs(b_v - a_v) / rate_v_per_s * rate_hz)))
+    return np.linspace(a_v, b_v, n + 1)[1:]
+
+
+def through(levels_v: list[float], start_v: float, rate_v_per_s: float, rate_hz: int) -> np.ndarray:
+    """A piecewise-linear waveform from start through each level at a constant rate (V/s)."""
+    parts = []
+    a = start_v
+    for b in levels_v:
+        if b != a:
+            parts.append(ramp(a, b, rate_v_per_s, rate_hz))
+        a = b
+    return np.concatenate(parts) if parts else np.array([start_v])
+
+
+class OpenLoopSession:
+    """configure → arm → play … → disarm, with a continuous time axis and the recorder fed."""
+
+    def __init__(self, bridge: Bridge, *, rate_hz: int = 1000, u_min_v: float = -2.0, u_max_v: float = 10.0,
+                 hold_v: float | None = None, rec: Any = None, progress: Progress | None = None,
+                 chunk_s: float = 10.0) -> None:
+        self.bridge = bridge
+        self.rate_hz = int(rate_hz)
+        self.u_min_v = float(u_min_v)
+        self.u_max_v = float(u_max_v)
+        self.hold_v = self.u_min_v if hold_v is None else float(hold_v)
+        self.rec = recorder(rec)
+        self.progress = progress
+        self.chunk = max(1, int(chunk_s * self.rate_hz))
+        self.t_next_s = 0.0
+        self.last_u_v = self.hold_v
+        self._armed = False
+
+    def __enter__(self) -> OpenLoopSession:
+        self.bridge.configure(BridgeConfig(sample_rate_hz=self.rate_hz, u_min_v=self.u_min_v,
+                                           u_max_v=self.u_max_v, safe_v=self.hold_v))
+        self.bridge.arm()
+        self._armed = True
+        self.rec.event("config", "open-loop session", rate_hz=self.rate_hz, u_min_v=self.u_min_v,
+                       u_max_v=self.u_max_v, hold_v=self.hold_v)
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        if self._armed:
+            self._armed = False
+            self.bridge.disarm()
+
+    def check(self, u_v: np.ndarray, what: str) -> None:
+        """Refuse a waveform beyond the allowed range before anything moves."""
+        lo, hi = float(np.min(u_v)), float(np.max(u_v))
+        if lo < self.u_min_v - 1e-9 or hi > self.u_max_v + 1e-9:
+            raise TrajectoryError(f"{what}: input {lo:.4g}..{hi:.4g} V leaves the allowed range "
+                                  f"{self.u_min_v:g}..{self.u_max_v:g} V")
+        if not np.all(np.isfinite(u_v)):
+            raise TrajectoryError(f"{what}: input contains NaN or inf")
+
+    def play(self, u_v: np.ndarray, phase: str) -> Played:
+        """Stream u_v (V) at the session rate; returns the samples. Records one block per chunk."""
+        u = np.asarray(u_v, dtype=float).ravel()
+        self.check(u, phase)
+        self.rec.event("phase", phase, samples=int(u.size), t_s=self.t_next_s)
+        ys, ts, sat = [], [], 0
+        truth: list[np.ndarray] | None = []
+        n = u.size
+        for a in range(0, n, self.chunk):
+            seg = u[a:a + self.chunk]
+            res = self.bridge.stream(seg)
+            t = self.t_next_s + np.arange(seg.size) / self.rate_hz
+            self.t_next_s += seg.size / self.rate_hz
+            self.rec.block(t, seg, res.y_um, res.true_um)
+            ys.append(res.y_um)
+            ts.append(t)
+            sat += res.count(SampleFlag.SATURATED)
+            if truth is not None:
+                if res.true_um is None:
+                    truth = None
+                else:
+                    truth.append(res.true_um)
+            if self.progress is not None:
+                self.progress(phase, min(1.0, (a + seg.size) / n))
+        self.last_u_v = float(u[-1])
+        return Played(np.concatenate(ts), u, np.concatenate(ys),
+                      None if truth is None else np.concatenate(truth), sat)
+
+    def hold(self, seconds: float, phase: str = "hold") -> Played:
+        return self.play(np.full(max(1, int(math.ceil(seconds * self.rate_hz))), self.last_u_v), phase)
