@@ -162,6 +162,8 @@ class DahlModel:
         if capacity < 8:
             raise ConfigError(f"DahlModel capacity must be >= 8 reversal points, got {capacity}")
         self.params = params
+        self._y0, self._u0, self._inv_k, self._h1 = params.y0, params.u0, 1.0 / params.k, params.h[0]
+        self._hrev = tuple(reversed(params.h[1:]))
         self.capacity = int(capacity)
         self._ys: list[float] = [0.0] * self.capacity
         self._zs: list[float] = [0.0] * self.capacity
@@ -172,6 +174,7 @@ class DahlModel:
         self.dropped = 0
         self.state = HysteresisState.UNKNOWN
         self._warned = False
+        self.scalar_below = 8   # evaluate: if segments average fewer samples than this, loop per sample
         self.reset_unknown(params.y0)
 
     # --- resets -----------------------------------------------------------
@@ -273,14 +276,14 @@ class DahlModel:
 
     def step(self, y_um: float) -> float:
         """Advance to y and return the input u (V) that produces it (eq. 2.8)."""
-        self._check_known()
+        if not self._warned and self.state is HysteresisState.UNKNOWN:
+            self._check_known()
         z = self.update(y_um)
-        p = self.params
-        x = y_um - p.y0
+        x = y_um - self._y0
         poly = 0.0
-        for hi in reversed(p.h[1:]):
+        for hi in self._hrev:                 # Horner on x·(h2 + x·(h3 + …)), preallocated coefficients
             poly = (poly + hi) * x
-        return p.u0 + x / p.k + p.h[0] * z + poly * x
+        return self._u0 + x * self._inv_k + self._h1 * z + poly * x
 
     def feedforward_v(self, y_d_um: float) -> float:
         """Inverse-free feedforward: u_ff = y_d/k + u_h(y_d), the model driven by the desired y (§2.6)."""
@@ -309,6 +312,12 @@ class DahlModel:
         before[0] = self._d
         before[1:] = sd[:-1]
         rev = np.flatnonzero(sd != before)          # reversal between sample r-1 and r
+        if rev.size * self.scalar_below > m:        # reversals at most samples (noise): the scalar
+            out = np.empty(m)                       # loop is cheaper than one numpy call per segment
+            upd = self.update
+            for i, v in enumerate(y.tolist()):
+                out[i] = upd(v)
+            return out
         bounds = np.concatenate(([0], rev, [m])).tolist()
         yl = y.tolist()
         yref = np.empty(m)

@@ -129,6 +129,7 @@ def test_dahl_per_sample_and_vectorised_agree(p: DahlParams, seq: list[float], c
     a, b = DahlModel(p, capacity=64), DahlModel(p, capacity=64)
     a.reset_initialised(0.0)
     b.reset_initialised(0.0)
+    b.scalar_below = 0            # always the segment-wise vectorised path, even on noisy samples
     za = np.array([a.update(v) for v in y])
     edges = sorted({0, y.size, *[c for c in cuts if c < y.size]})
     zb = np.concatenate([b.evaluate(y[i:j]) for i, j in zip(edges[:-1], edges[1:])])
