@@ -428,6 +428,29 @@ def _basis(y: Array, i_top: int, sigma: float, y0: float, yr: float, order: int,
     return np.column_stack(cols)
 
 
+def _lsq(A: Array, b: Array) -> Array:
+    """Linear least squares for a tall, thin A: equilibrated normal equations plus one refinement step.
+
+    Much cheaper than an SVD on 20k x 6, and the refinement brings the accuracy back to
+    about cond(A)·eps, which is what the variable projection needs.
+    """
+    s = np.sqrt(np.einsum("ij,ij->j", A, A))
+    s[s == 0] = 1.0
+    As = A / s
+    G = As.T @ As
+    try:
+        c = np.linalg.cholesky(G)
+    except np.linalg.LinAlgError:
+        return np.linalg.lstsq(A, b, rcond=None)[0]
+
+    def solve(rhs: Array) -> Array:
+        return np.linalg.solve(c.T, np.linalg.solve(c, rhs))
+
+    th = solve(As.T @ b)
+    th = th + solve(As.T @ (b - As @ th))
+    return th / s
+
+
 def _unpack(theta: Array, sigma: float, y0: float, scale: float, order: int) -> DahlParams:
     u0, a1, h1 = float(theta[0]), float(theta[1]), float(theta[2])
     hpoly = tuple(float(theta[1 + i]) / scale ** i for i in range(2, order + 1))
@@ -460,7 +483,7 @@ def fit_varpro(loop: OuterLoop, order: int = 4, max_samples: int = 20_000, refin
     def project(q: Array, w: Array) -> tuple[Array, Array]:
         sigma = math.exp(q[0]) / scale
         A = _basis(y, i_top, sigma, q[1], q[2], order, scale)
-        theta = np.linalg.lstsq(A * w[:, None], u * w, rcond=None)[0]
+        theta = _lsq(A * w[:, None], u * w)
         return theta, (u - A @ theta) * w
 
     # a coarse scan of σ·span before the local search (the cost is not convex in σ)
