@@ -189,6 +189,67 @@ def synthetic_loop(params: DahlParams, u_top_v: float, n: int = 4000, noise_um: 
     return OuterLoop(t_s=t, u_v=u, y_um=y, i_top=n_half - 1, source="synthetic")
 
 
+def simulate_dahl_plant(params: DahlParams, u_v: ArrayLike, model: DahlModel | None = None) -> Array:
+    """The displacement (µm) of a plant that *is* the Dahl model, driven by the input u (V).
+
+    Solves u_k = u(y_k; memory) sample by sample (safeguarded Newton on the
+    monotone branch function, `DahlModel.peek`), then commits y_k to the memory.
+    For studies and tests: a plant whose identification and compensation can
+    be exact. model carries the memory (default: as after full-loop initialisation).
+    """
+    m = model if model is not None else DahlModel(params)
+    if model is None:
+        m.reset_initialised()
+    p = params
+    inv_k, h1, y0, u0 = 1.0 / p.k, p.h[0], p.y0, p.u0
+    hp = p.h[1:]
+
+    def f_and_slope(y: float, target: float) -> tuple[float, float]:
+        z, dz = m.peek(y)
+        x = y - y0
+        poly = 0.0
+        dpoly = 0.0
+        for i, hi in enumerate(hp, start=2):
+            poly += hi * x ** i
+            dpoly += i * hi * x ** (i - 1)
+        return u0 + x * inv_k + h1 * z + poly - target, inv_k + h1 * dz + dpoly
+
+    u = np.asarray(u_v, dtype=float).ravel()
+    out = np.empty(u.size)
+    y = m.y_um
+    for k, target in enumerate(u.tolist()):
+        f, g = f_and_slope(y, target)
+        if f == 0.0:
+            out[k] = y
+            m.update(y)
+            continue
+        # bracket the root: u(y) is increasing, so step from y in the direction of -f
+        step = -f * p.k
+        lo, hi = (y, y + step) if step > 0 else (y + step, y)
+        while f_and_slope(hi, target)[0] < 0:
+            hi += 2 * abs(step) + 1e-9
+        while f_and_slope(lo, target)[0] > 0:
+            lo -= 2 * abs(step) + 1e-9
+        yk = y + step
+        for _ in range(60):
+            fk, gk = f_and_slope(yk, target)
+            if fk > 0:
+                hi = yk
+            else:
+                lo = yk
+            nxt = yk - fk / gk if gk > 0 else 0.5 * (lo + hi)
+            if not lo < nxt < hi:
+                nxt = 0.5 * (lo + hi)
+            if abs(nxt - yk) < 1e-13 or hi - lo < 1e-13:
+                yk = nxt
+                break
+            yk = nxt
+        m.update(yk)
+        out[k] = yk
+        y = yk
+    return out
+
+
 # --- the report ------------------------------------------------------------------
 def _segments(x_cmd: Array) -> list[tuple[int, int]]:
     """Index ranges [a, b] of monotone runs of the commanded input (holds belong to the run before)."""

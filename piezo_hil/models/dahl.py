@@ -274,6 +274,31 @@ class DahlModel:
         self._z = z
         return z
 
+    def peek(self, y_um: float) -> tuple[float, float]:
+        """(z, dz/dy) that `update(y)` would give, without changing the memory.
+
+        (A full stack would merge its innermost pair on that update; peek ignores
+        that, which changes nothing on the current branch.)
+        """
+        y = float(y_um)
+        d = self._d
+        n = self._n
+        ys, zs = self._ys, self._zs
+        t = n - 1
+        pushed = (y - self._y) * d < 0.0
+        if pushed:                                   # a reversal at the previous sample, virtually
+            d = -d
+            t = n
+
+        def at(i: int) -> tuple[float, float]:
+            return (self._y, self._z) if (pushed and i == n) else (ys[i], zs[i])
+
+        while t > 2 and (y - at(t - 1)[0]) * d >= 0.0:
+            t -= 2
+        yr, zr = at(t)
+        e = math.exp(-self.params.sigma * d * (y - yr))
+        return zr + d * (1.0 - e), self.params.sigma * e
+
     def step(self, y_um: float) -> float:
         """Advance to y and return the input u (V) that produces it (eq. 2.8)."""
         if not self._warned and self.state is HysteresisState.UNKNOWN:
@@ -374,6 +399,7 @@ class DahlModel:
 
     def hysteretic_v(self, y_um: ArrayLike) -> NDArray[np.float64]:
         """Advance along y and return u_h (V), the part compensation subtracts (§2.5)."""
+        self._check_known()
         y = np.asarray(y_um, dtype=float).ravel()
         return self.params.hysteretic_v(y, self.evaluate(y))
 
