@@ -1,0 +1,511 @@
+"""One publisher per process: procedures record runs, sinks drain them off the control loop.
+
+The control loop calls :meth:`Recorder.sample` once per tick. That call only appends one tuple
+to a Python list; every ``batch_size`` samples (or ``flush_interval_s`` of run time) the list is
+handed, as one batch, to each sink's bounded queue. A worker thread per sink converts batches to
+numpy blocks and writes them. The loop never takes a lock and never waits for a sink: when a
+sink's queue already holds ``queue_samples`` samples, the batch is dropped *for that sink only*,
+counted, and the sink is told about the gap so it can write the loss into its recording.
+:meth:`Recorder.close` waits for the sinks to drain and returns a :class:`RunSummary` with the
+loss per sink.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+import platform
+import threading
+import time
+import uuid
+from collections import deque
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import numpy as np
+
+import piezo_hil
+from piezo_hil.errors import DataError, LifecycleError
+from piezo_hil.telemetry.schema import CORE_FIELDS, SampleLayout
+
+_NAN = math.nan
+
+
+# --- what sinks receive ---------------------------------------------------------------------
+@dataclass(frozen=True)
+class RunInfo:
+    """Everything known about a run when it begins (stored as MCAP metadata/attachments)."""
+
+    name: str
+    run_id: str
+    layout: SampleLayout
+    started_unix_ns: int
+    config: Mapping[str, Any] | None = None
+    model: Mapping[str, Any] | None = None
+    bridge_info: Mapping[str, Any] | None = None
+    sample_rate_hz: float | None = None
+    software_version: str = piezo_hil.__version__
+    python_version: str = field(default_factory=platform.python_version)
+
+
+@dataclass(frozen=True)
+class SampleBlock:
+    """Consecutive samples ``first_index .. first_index + n - 1`` of a run, as a (n, width) array."""
+
+    first_index: int
+    rows: np.ndarray
+
+    @property
+    def n(self) -> int:
+        return int(self.rows.shape[0])
+
+
+@dataclass(frozen=True)
+class Event:
+    """A discrete happening: phase change, fault, deadline miss, configuration change, loss."""
+
+    t_s: float
+    kind: str
+    message: str
+    fields: Mapping[str, Any] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class RunSummary:
+    """What :meth:`Recorder.close` returns. ``lost`` is the worst sink's count of lost samples."""
+
+    name: str
+    run_id: str
+    samples: int
+    events: int
+    lost: int
+    lost_by_sink: dict[str, int]
+    sink_errors: dict[str, str]
+    path: str | None
+    duration_s: float
+
+
+class Sink(Protocol):
+    """A consumer of runs. Methods are called from the sink's own worker thread, in order."""
+
+    name: str
+    # optional: ``queue_samples`` (int) overrides the publisher's per-sink queue bound
+
+    def open_run(self, info: RunInfo) -> None: ...
+    def write_block(self, block: SampleBlock) -> None: ...
+    def write_event(self, event: Event) -> None: ...
+    def write_loss(self, first_index: int, count: int, reason: str) -> None: ...
+    def close_run(self, summary: RunSummary) -> None: ...
+    @property
+    def path(self) -> str | None: ...
+
+
+# --- the worker that drives one sink --------------------------------------------------------
+@dataclass
+class _Batch:
+    first_index: int
+    n: int
+    rows: list[tuple[float, ...]]
+
+
+class _SinkWorker:
+    """A bounded queue and a thread that feeds one sink. Counters are single-writer."""
+
+    def __init__(self, sink: Sink, info: RunInfo, queue_samples: int, poll_s: float) -> None:
+        self.sink = sink
+        self.info = info
+        self.capacity = queue_samples
+        self.poll_s = poll_s
+        self.q: deque[Any] = deque()
+        self.pushed = 0  # samples queued (written by the producer only)
+        self.consumed = 0  # samples taken (written by the worker only)
+        self.dropped = 0  # samples refused at the queue (producer only)
+        self.failed_lost = 0  # samples not written because the sink raised (worker only)
+        self.expected = 0  # next sample index the sink should see (worker only)
+        self.error: str | None = None
+        self.idle = threading.Event()
+        self._stop = False
+        self._width = info.layout.width
+        self.thread = threading.Thread(target=self._run, name=f"telemetry-{sink.name}", daemon=True)
+
+    # producer side (the control loop's thread)
+    def offer(self, batch: _Batch) -> None:
+        if self.pushed - self.consumed + batch.n > self.capacity:
+            self.dropped += batch.n
+            return
+        self.pushed += batch.n
+        self.q.append(batch)
+
+    def offer_item(self, item: Any) -> None:
+        self.q.append(item)
+
+    # worker side
+    def _run(self) -> None:
+        self._call(self.sink.open_run, self.info)
+        q = self.q
+        while True:
+            try:
+                item = q.popleft()
+            except IndexError:
+                self.idle.set()
+                if self._stop:
+                    return
+                time.sleep(self.poll_s)
+                continue
+            self.idle.clear()
+            if isinstance(item, _Batch):
+                self._block(item)
+            elif isinstance(item, Event):
+                self._call(self.sink.write_event, item)
+            elif isinstance(item, _Sync):
+                self._note_gap(item.next_index, "sink queue full")
+                item.done.set()
+            elif isinstance(item, RunSummary):
+                self._call(self.sink.close_run, item)
+                self._stop = True
+
+    def _note_gap(self, first_index: int, reason: str) -> None:
+        if first_index > self.expected:
+            self._call(self.sink.write_loss, self.expected, first_index - self.expected, reason)
+            self.expected = first_index
+
+    def _block(self, b: _Batch) -> None:
+        rows = np.fromiter(itertools.chain.from_iterable(b.rows), np.float64, b.n * self._width)
+        self.consumed += b.n
+        self._note_gap(b.first_index, "sink queue full")
+        self.expected = b.first_index + b.n
+        if self.error is not None:
+            self.failed_lost += b.n
+            return
+        if not self._call(self.sink.write_block, SampleBlock(b.first_index, rows.reshape(b.n, self._width))):
+            self.failed_lost += b.n
+
+    def _call(self, fn: Any, *args: Any) -> bool:
+        if self.error is not None and fn is not self.sink.close_run:
+            return False
+        try:
+            fn(*args)
+            return True
+        except Exception as exc:  # a sink failing must never stop the loop or the other sinks
+            if self.error is None:
+                self.error = f"{type(exc).__name__}: {exc}"
+            return False
+
+    @property
+    def lost(self) -> int:
+        return self.dropped + self.failed_lost
+
+
+@dataclass
+class _Sync:
+    next_index: int
+    done: threading.Event = field(default_factory=threading.Event)
+
+
+# --- what procedures hold -------------------------------------------------------------------
+class Recorder:
+    """One run being recorded. Get it from :meth:`Publisher.begin_run`."""
+
+    def __init__(
+        self,
+        info: RunInfo,
+        sinks: Sequence[Sink],
+        *,
+        batch_size: int,
+        flush_interval_s: float,
+        queue_samples: int,
+        poll_s: float,
+    ) -> None:
+        self.info = info
+        self._layout = info.layout
+        self._nterms = len(info.layout.term_names)
+        self._ntheta = len(info.layout.theta_names)
+        self._batch_size = batch_size
+        self._flush_interval_s = flush_interval_s
+        self._rows: list[tuple[float, ...]] = []
+        self._next_index = 0
+        self._t_next = -math.inf
+        self._t_last = 0.0
+        self._events = 0
+        self._closed = False
+        self._t0_wall = time.monotonic()
+        self._workers = [
+            _SinkWorker(s, info, int(getattr(s, "queue_samples", None) or queue_samples), poll_s) for s in sinks
+        ]
+        for w in self._workers:
+            w.thread.start()
+
+    # -- the hot path --------------------------------------------------------------------------
+    def sample(
+        self,
+        t_s: float,
+        u_v: float,
+        y_um: float,
+        y_true_um: float | None,
+        yd_um: float,
+        yd_dot_um_s: float,
+        terms: Mapping[str, float] | Sequence[float] = (),
+        theta: Sequence[float] = (),
+        flags: int = 0,
+    ) -> None:
+        """Record one tick. The first call checks the shapes; later calls only append."""
+        self._check_first(terms, theta)
+        self.sample = self._sample_fast  # type: ignore[method-assign]
+        self._sample_fast(t_s, u_v, y_um, y_true_um, yd_um, yd_dot_um_s, terms, theta, flags)
+
+    def _sample_fast(
+        self,
+        t_s: float,
+        u_v: float,
+        y_um: float,
+        y_true_um: float | None,
+        yd_um: float,
+        yd_dot_um_s: float,
+        terms: Mapping[str, float] | Sequence[float] = (),
+        theta: Sequence[float] = (),
+        flags: int = 0,
+    ) -> None:
+        rows = self._rows
+        rows.append(
+            (
+                t_s,
+                u_v,
+                y_um,
+                _NAN if y_true_um is None else y_true_um,
+                yd_um,
+                yd_dot_um_s,
+                flags,
+                *(terms.values() if type(terms) is dict else terms),
+                *theta,
+            )
+        )
+        if len(rows) >= self._batch_size or t_s >= self._t_next:
+            self._handoff(t_s)
+
+    def _check_first(self, terms: Any, theta: Any) -> None:
+        if self._closed:
+            raise LifecycleError(f"run {self.info.name!r} is closed; begin a new run to record more")
+        names = self._layout.term_names
+        if isinstance(terms, Mapping):
+            if tuple(terms) != names:
+                raise DataError(f"terms keys {list(terms)} do not match term_names {list(names)} (same order)")
+        elif len(terms) != len(names):
+            raise DataError(f"{len(terms)} terms given, term_names has {len(names)}")
+        if len(theta) != self._ntheta:
+            raise DataError(f"{len(theta)} theta values given, theta_names has {self._ntheta}")
+
+    def _handoff(self, t_s: float | None) -> None:
+        """Give the pending samples to the sinks; ``t_s`` (the latest time) restarts the flush clock."""
+        rows = self._rows
+        self._rows = []
+        if t_s is not None:
+            self._t_next = t_s + self._flush_interval_s
+        n = len(rows)
+        if n == 0:
+            return
+        self._t_last = rows[-1][0]
+        width = self._layout.width
+        if len(rows[0]) != width or len(rows[-1]) != width:
+            bad = rows[0] if len(rows[0]) != width else rows[-1]
+            raise DataError(
+                f"a sample has {len(bad)} values, the run's layout has {width} "
+                f"({len(CORE_FIELDS)} core + terms + theta): terms/theta changed length mid-run"
+            )
+        batch = _Batch(self._next_index, n, rows)
+        self._next_index += n
+        for w in self._workers:
+            w.offer(batch)
+
+    # -- open loop, events, close -----------------------------------------------------------------
+    def block(
+        self,
+        t_s: np.ndarray,
+        u_v: np.ndarray,
+        y_um: np.ndarray,
+        y_true_um: np.ndarray | None = None,
+        yd_um: np.ndarray | None = None,
+        yd_dot_um_s: np.ndarray | None = None,
+        terms: Mapping[str, np.ndarray] | None = None,
+        theta: Mapping[str, np.ndarray] | np.ndarray | None = None,
+        flags: np.ndarray | None = None,
+    ) -> None:
+        """Record an open-loop block of samples given as arrays (missing columns are NaN / 0)."""
+        if self._closed:
+            raise LifecycleError(f"run {self.info.name!r} is closed; begin a new run to record more")
+        t = np.asarray(t_s, dtype=np.float64)
+        n = t.shape[0]
+        lay = self._layout
+        mat = np.full((n, lay.width), np.nan)
+
+        def put(col: int, v: Any, what: str) -> None:
+            a = np.asarray(v, dtype=np.float64)
+            if a.shape != (n,):
+                raise DataError(f"block column {what} has shape {a.shape}, expected ({n},) like t_s")
+            mat[:, col] = a
+
+        put(0, t, "t_s")
+        put(1, u_v, "u_v")
+        put(2, y_um, "y_um")
+        for col, v, what in ((3, y_true_um, "y_true_um"), (4, yd_um, "yd_um"), (5, yd_dot_um_s, "yd_dot_um_s")):
+            if v is not None:
+                put(col, v, what)
+        mat[:, 6] = 0.0 if flags is None else np.asarray(flags, dtype=np.float64)
+        base = len(CORE_FIELDS)
+        if terms is not None:
+            for k, name in enumerate(lay.term_names):
+                if name in terms:
+                    put(base + k, terms[name], f"term {name!r}")
+        if theta is not None:
+            base2 = base + len(lay.term_names)
+            if isinstance(theta, Mapping):
+                for k, name in enumerate(lay.theta_names):
+                    if name in theta:
+                        put(base2 + k, theta[name], f"theta {name!r}")
+            else:
+                th = np.asarray(theta, dtype=np.float64)
+                if th.shape != (n, len(lay.theta_names)):
+                    raise DataError(f"theta block has shape {th.shape}, expected ({n}, {len(lay.theta_names)})")
+                mat[:, base2 : base2 + th.shape[1]] = th
+        self._handoff(None)  # keep order: pending samples first
+        step = self._batch_size
+        for i in range(0, n, step):
+            chunk = [tuple(r) for r in mat[i : i + step].tolist()]
+            self._rows = chunk
+            self._handoff(None)
+
+    def event(self, kind: str, message: str, **fields: Any) -> None:
+        """Record an event at the time of the latest sample (or ``t_s=`` given as a field)."""
+        if self._closed:
+            raise LifecycleError(f"run {self.info.name!r} is closed; cannot record event {kind!r}")
+        t_s = float(fields.pop("t_s", self._rows[-1][0] if self._rows else self._t_last))
+        self._handoff(None)
+        ev = Event(t_s=t_s, kind=str(kind), message=str(message), fields=fields)
+        self._events += 1
+        for w in self._workers:
+            w.offer_item(ev)
+
+    @property
+    def samples(self) -> int:
+        """Samples recorded so far (handed off or pending)."""
+        return self._next_index + len(self._rows)
+
+    def close(self, timeout_s: float = 120.0) -> RunSummary:
+        """Drain every sink, write the summary into the recordings, stop the workers."""
+        if self._closed:
+            raise LifecycleError(f"run {self.info.name!r} is already closed")
+        self._handoff(None)
+        self._closed = True
+        syncs = []
+        for w in self._workers:
+            s = _Sync(self._next_index)
+            w.offer_item(s)
+            syncs.append(s)
+        deadline = time.monotonic() + timeout_s
+        for w, s in zip(self._workers, syncs):
+            if not s.done.wait(max(0.0, deadline - time.monotonic())):
+                w.error = w.error or f"sink did not drain within {timeout_s} s"
+        summary = RunSummary(
+            name=self.info.name,
+            run_id=self.info.run_id,
+            samples=self._next_index,
+            events=self._events,
+            lost=max((w.lost for w in self._workers), default=0),
+            lost_by_sink={w.sink.name: w.lost for w in self._workers},
+            sink_errors={w.sink.name: w.error for w in self._workers if w.error},
+            path=next((w.sink.path for w in self._workers if w.sink.path), None),
+            duration_s=time.monotonic() - self._t0_wall,
+        )
+        for w in self._workers:
+            w.offer_item(summary)
+        for w in self._workers:
+            w.thread.join(max(0.0, deadline - time.monotonic()))
+        return summary
+
+    def __enter__(self) -> Recorder:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        if not self._closed:
+            self.close()
+
+
+class NullRecorder:
+    """Same methods as :class:`Recorder`; records nothing. Procedures default to it."""
+
+    samples = 0
+
+    def sample(self, *args: Any, **kwargs: Any) -> None:
+        pass
+
+    def block(self, *args: Any, **kwargs: Any) -> None:
+        pass
+
+    def event(self, kind: str, message: str, **fields: Any) -> None:
+        pass
+
+    def close(self, timeout_s: float = 0.0) -> RunSummary:
+        return RunSummary("", "", 0, 0, 0, {}, {}, None, 0.0)
+
+    def __enter__(self) -> NullRecorder:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        pass
+
+
+class SinkFactory(Protocol):
+    """Makes a fresh sink for each run (an MCAP sink writes one file per run)."""
+
+    def __call__(self) -> Sink: ...
+
+
+class Publisher:
+    """Begins runs and gives each its sinks.
+
+    ``sinks`` are factories (a sink class with its options bound, e.g.
+    ``functools.partial(McapSink, "runs/")``), called once per run.
+    """
+
+    def __init__(
+        self,
+        sinks: Sequence[SinkFactory] = (),
+        *,
+        batch_size: int = 1024,
+        flush_interval_s: float = 0.05,
+        queue_samples: int = 1 << 20,
+        poll_s: float = 0.005,
+    ) -> None:
+        if batch_size < 1:
+            raise DataError(f"batch_size must be >= 1, got {batch_size}")
+        if queue_samples < batch_size:
+            raise DataError(f"queue_samples ({queue_samples}) must be >= batch_size ({batch_size})")
+        self._factories = list(sinks)
+        self._opts = dict(
+            batch_size=batch_size, flush_interval_s=flush_interval_s, queue_samples=queue_samples, poll_s=poll_s
+        )
+
+    def begin_run(
+        self,
+        name: str,
+        *,
+        config: Mapping[str, Any] | None = None,
+        model: Mapping[str, Any] | None = None,
+        bridge_info: Mapping[str, Any] | None = None,
+        term_names: Sequence[str] = (),
+        theta_names: Sequence[str] = (),
+        sample_rate_hz: float | None = None,
+    ) -> Recorder:
+        """Start recording a run; every sink factory makes a fresh sink for it."""
+        info = RunInfo(
+            name=name,
+            run_id=uuid.uuid4().hex,
+            layout=SampleLayout(tuple(term_names), tuple(theta_names)),
+            started_unix_ns=time.time_ns(),
+            config=config,
+            model=model,
+            bridge_info=bridge_info,
+            sample_rate_hz=sample_rate_hz,
+        )
+        sinks = [f() for f in self._factories]
+        return Recorder(info, sinks, **self._opts)  # type: ignore[arg-type]
