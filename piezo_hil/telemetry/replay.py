@@ -290,3 +290,25 @@ def replay_to_rerun(
     )
     sink.close_run(summary)
     return summary
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m piezo_hil.telemetry.replay RUN.mcap [--save OUT.rrd] [--connect URL] [--spawn]``."""
+    import argparse
+
+    p = argparse.ArgumentParser(prog="python -m piezo_hil.telemetry.replay", description=main.__doc__)
+    p.add_argument("mcap", help="a run recorded by the MCAP sink")
+    p.add_argument("--save", help="write an .rrd file")
+    p.add_argument("--connect", metavar="URL", help="stream to a Rerun viewer/server (rerun+http://HOST:PORT/proxy)")
+    p.add_argument("--spawn", action="store_true", help="spawn a Rerun viewer (needs a display)")
+    p.add_argument("--max-rate-hz", type=float, default=10_000.0, help="time-series rate shown in the viewer")
+    a = p.parse_args(argv)
+    if not (a.save or a.connect or a.spawn):
+        p.error("give --save, --connect or --spawn")
+    s = replay_to_rerun(a.mcap, save=a.save, connect_url=a.connect, spawn=a.spawn, max_rate_hz=a.max_rate_hz)
+    print(f"replayed {s.samples} samples and {s.events} events of run {s.name!r}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,153 @@
+"""A recorded MCAP run replays into Rerun with the live blueprint, and renders into a report."""
+
+from __future__ import annotations
+
+import functools
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+os.environ.setdefault("CI", "1")
+
+from rerun.chunk import RrdReader  # noqa: E402
+
+from piezo_hil.errors import DataError  # noqa: E402
+from piezo_hil.telemetry.mcap_sink import McapSink  # noqa: E402
+from piezo_hil.telemetry.publisher import Publisher  # noqa: E402
+from piezo_hil.telemetry.replay import load_run, replay_to_rerun  # noqa: E402
+from piezo_hil.telemetry.report import _metrics, find_period_s, render_report  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[2]
+FS, F, T = 50_000.0, 100.0, 0.2  # 100 Hz reference, 20 periods
+
+
+def _tracking_run(tmp_path: Path) -> tuple[str, dict[str, np.ndarray]]:
+    """y_d = 1.2 (1 − cos 2π f t) µm; e = 100 nm for t < 50 ms then 10 nm (an analytic oracle)."""
+    n = int(T * FS)
+    t = np.arange(n) / FS
+    yd = 1.2 * (1 - np.cos(2 * np.pi * F * t))
+    e = np.where(t < 0.05, 0.1, 0.01)
+    y = yd + e
+    u = 0.8 * y + 0.3 * np.sin(2 * np.pi * F * t)
+    pub = Publisher([functools.partial(McapSink, tmp_path)])
+    rec = pub.begin_run(
+        "track", config={"trajectory": {"kind": "sine", "frequency_hz": F}}, model={"k": 1.25, "h1": 0.1},
+        bridge_info={"identity": "twin"}, theta_names=("theta_1", "theta_2"), sample_rate_hz=FS,
+    )
+    for i in range(n):
+        rec.sample(t[i], u[i], y[i], y[i], yd[i], 0.0, (), (1.0 + t[i], -t[i]), 0)
+        if i == n // 2:
+            rec.event("phase", "halfway")
+    s = rec.close()
+    return s.path, {"t": t, "u": u, "y": y, "yd": yd, "e": e}
+
+
+def test_metrics_match_the_analytic_values(tmp_path: Path) -> None:
+    path, d = _tracking_run(tmp_path)
+    run = load_run(path)
+    period = find_period_s(run.config)
+    assert period == pytest.approx(0.01)
+    m = _metrics(run.t_s, run.e_um, period)
+    tf = d["t"][-1]
+    l2 = np.sqrt((0.1**2 * 0.05 + 0.01**2 * (tf - 0.05)) / tf) * 1e3
+    assert m.l2_nm == pytest.approx(l2, rel=2e-3)
+    assert m.e_m_nm == pytest.approx(100.0)
+    assert m.e_f_nm == pytest.approx(10.0)  # the 100 nm start is outside the last two periods
+    with pytest.raises(DataError, match="at least 2 samples"):
+        _metrics(np.zeros(1), np.zeros(1), None)
+
+
+def test_report_renders_figures_and_summary_from_the_cli(tmp_path: Path) -> None:
+    path, _ = _tracking_run(tmp_path)
+    out = tmp_path / "report"
+    res = subprocess.run(
+        [sys.executable, "-m", "piezo_hil.telemetry.report", path, "--out", str(out)],
+        env={**os.environ, "PYTHONPATH": str(ROOT), "MPLBACKEND": "Agg"}, capture_output=True, text=True, timeout=120,
+    )
+    assert res.returncode == 0, res.stderr
+    for name in ("trajectory", "error", "input", "theta", "loop"):
+        png = out / f"{name}.png"
+        assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", name
+    md = (out / "summary.md").read_text()
+    assert "| 100 | 10 |" in md  # e_M and e_F in nm
+    assert '"k": 1.25' in md and "halfway" in md and "lost samples: 0" in md
+
+
+def test_report_refuses_an_empty_run(tmp_path: Path) -> None:
+    s = Publisher([functools.partial(McapSink, tmp_path)]).begin_run("empty").close()
+    with pytest.raises(DataError, match="no samples"):
+        render_report(s.path, tmp_path / "r")
+
+
+def _scalars(rrd: Path, entity: str) -> np.ndarray:
+    vals: list[tuple[int, float]] = []
+    for chunk in RrdReader(rrd).stream():
+        rb = chunk.to_record_batch()
+        if str(chunk.entity_path) == entity and "time" in rb.schema.names:
+            ts = rb.column("time").cast("int64").to_pylist()
+            vs = [v[0] for v in rb.column("Scalars:scalars").to_pylist()]
+            vals += list(zip(ts, vs))
+    vals.sort()
+    return np.array([v for _, v in vals])
+
+
+def test_replay_opens_the_run_in_rerun_with_the_blueprint(tmp_path: Path) -> None:
+    path, d = _tracking_run(tmp_path)
+    rrd = tmp_path / "replay.rrd"
+    s = replay_to_rerun(path, save=rrd)
+    assert s.samples == len(d["t"])
+    res = subprocess.run([str(Path(sys.executable).with_name("rerun")), "rrd", "verify", str(rrd)],
+                         env={**os.environ, "CI": "1"}, capture_output=True, text=True, timeout=60)
+    assert res.returncode == 0, res.stdout + res.stderr
+    assert np.array_equal(_scalars(rrd, "/control/u_v"), d["u"][::5])
+    assert np.allclose(_scalars(rrd, "/error/e_um"), d["e"][::5], atol=1e-12)
+    assert np.array_equal(_scalars(rrd, "/theta/theta_theta_2"), -d["t"][::5])
+    # the same default blueprint as a live run: the same views
+    assert _view_names(rrd) == _view_names(_live_rrd(tmp_path)) >= {
+        "Position and reference (µm)", "Tracking error e = y − y_d (µm)", "Control voltage u (V)",
+        "Parameter estimates θ̂", "Hysteresis loop: y (up) against u", "Events",
+    }
+
+
+def _view_names(rrd: Path) -> set[str]:
+    reader = RrdReader(rrd)
+    (bp,) = reader.blueprints()
+    names: set[str] = set()
+    for chunk in reader.stream(store=bp):
+        rb = chunk.to_record_batch()
+        for c in rb.schema.names:
+            if c.endswith("display_name"):
+                names.update(v[0] for v in rb.column(c).to_pylist() if v)
+    return names
+
+
+def _live_rrd(tmp_path: Path) -> Path:
+    from piezo_hil.telemetry.rerun_sink import RerunSink
+
+    rrd = tmp_path / "live.rrd"
+    rec = Publisher([functools.partial(RerunSink, save=rrd)]).begin_run("live", theta_names=("a",))
+    rec.sample(0.0, 0.0, 0.0, None, 0.0, 0.0, (), (0.0,), 0)
+    rec.close()
+    return rrd
+
+
+def test_a_cut_off_file_reports_unfinished_and_still_replays(tmp_path: Path) -> None:
+    pub = Publisher([functools.partial(McapSink, tmp_path, chunk_size=16 * 1024)], batch_size=256)
+    rec = pub.begin_run("cut", theta_names=("a",))
+    for i in range(20_000):
+        rec.sample(i / FS, float(i), 0.0, None, 0.0, 0.0, (), (0.0,), 0)
+    path = Path(rec.close().path)
+    data = path.read_bytes()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[: int(len(data) * 0.6)])  # what a writer killed mid-run leaves
+    run = load_run(cut)
+    assert not run.finished and "not finished" in run.problem
+    assert 0 < run.n < 20_000 and np.array_equal(run.u_v, np.arange(run.n, dtype=float))
+    with pytest.raises(DataError, match="not finished"):
+        load_run(cut, strict=True)
+    s = replay_to_rerun(cut, save=tmp_path / "cut.rrd")
+    assert s.samples == run.n
