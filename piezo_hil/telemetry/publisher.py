@@ -12,9 +12,17 @@ loss per sink.
 
 from __future__ import annotations
 
+import fcntl
+import functools
 import itertools
 import math
+import os
+import pickle
 import platform
+import select
+import struct
+import subprocess
+import sys
 import threading
 import time
 import uuid
@@ -26,7 +34,7 @@ from typing import Any, Protocol
 import numpy as np
 
 import piezo_hil
-from piezo_hil.errors import DataError, LifecycleError
+from piezo_hil.errors import ConfigError, DataError, LifecycleError
 from piezo_hil.telemetry.schema import CORE_FIELDS, SampleLayout
 
 _NAN = math.nan
@@ -106,7 +114,7 @@ class Sink(Protocol):
 class _Batch:
     first_index: int
     n: int
-    rows: list[tuple[float, ...]]
+    rows: list[tuple[float, ...]] | np.ndarray
 
 
 class _SinkWorker:
@@ -120,7 +128,8 @@ class _SinkWorker:
         self.q: deque[Any] = deque()
         self.pushed = 0  # samples queued (written by the producer only)
         self.consumed = 0  # samples taken (written by the worker only)
-        self.dropped = 0  # samples refused at the queue (producer only)
+        self.dropped = 0  # samples refused at this queue (producer only)
+        self.gap_lost = 0  # samples never seen: index gaps, whatever dropped them (worker only)
         self.failed_lost = 0  # samples not written because the sink raised (worker only)
         self.expected = 0  # next sample index the sink should see (worker only)
         self.error: str | None = None
@@ -159,7 +168,7 @@ class _SinkWorker:
             elif isinstance(item, Event):
                 self._call(self.sink.write_event, item)
             elif isinstance(item, _Sync):
-                self._note_gap(item.next_index, "sink queue full")
+                self._note_gap(item.next_index, "queue full")
                 item.done.set()
             elif isinstance(item, RunSummary):
                 self._call(self.sink.close_run, item)
@@ -167,13 +176,17 @@ class _SinkWorker:
 
     def _note_gap(self, first_index: int, reason: str) -> None:
         if first_index > self.expected:
+            self.gap_lost += first_index - self.expected
             self._call(self.sink.write_loss, self.expected, first_index - self.expected, reason)
             self.expected = first_index
 
     def _block(self, b: _Batch) -> None:
-        rows = np.fromiter(itertools.chain.from_iterable(b.rows), np.float64, b.n * self._width)
+        if isinstance(b.rows, np.ndarray):
+            rows = b.rows
+        else:
+            rows = np.fromiter(itertools.chain.from_iterable(b.rows), np.float64, b.n * self._width)
         self.consumed += b.n
-        self._note_gap(b.first_index, "sink queue full")
+        self._note_gap(b.first_index, "queue full")
         self.expected = b.first_index + b.n
         if self.error is not None:
             self.failed_lost += b.n
@@ -194,13 +207,53 @@ class _SinkWorker:
 
     @property
     def lost(self) -> int:
-        return self.dropped + self.failed_lost
+        """Samples this sink did not write (read after the worker has synced)."""
+        return self.gap_lost + self.failed_lost
 
 
 @dataclass
 class _Sync:
     next_index: int
     done: threading.Event = field(default_factory=threading.Event)
+
+
+def _finish_workers(
+    workers: Sequence[_SinkWorker], info: RunInfo, samples: int, events: int, duration_s: float, timeout_s: float
+) -> RunSummary:
+    """Drain every worker, compute the loss per sink, hand the summary to the sinks, stop them."""
+    syncs = []
+    for w in workers:
+        sy = _Sync(samples)
+        w.offer_item(sy)
+        syncs.append(sy)
+    deadline = time.monotonic() + timeout_s
+    for w, sy in zip(workers, syncs):
+        if not sy.done.wait(max(0.0, deadline - time.monotonic())):
+            w.error = w.error or f"sink did not drain within {timeout_s} s"
+            w.failed_lost = max(w.failed_lost, samples - w.consumed)
+    summary = RunSummary(
+        name=info.name,
+        run_id=info.run_id,
+        samples=samples,
+        events=events,
+        lost=max((w.lost for w in workers), default=0),
+        lost_by_sink={w.sink.name: w.lost for w in workers},
+        sink_errors={w.sink.name: w.error for w in workers if w.error},
+        path=next((w.sink.path for w in workers if w.sink.path), None),
+        duration_s=duration_s,
+    )
+    for w in workers:
+        w.offer_item(summary)
+    for w in workers:
+        w.thread.join(max(0.0, deadline - time.monotonic()))
+    return summary
+
+
+def _start_workers(sinks: Sequence[Sink], info: RunInfo, queue_samples: int, poll_s: float) -> list[_SinkWorker]:
+    workers = [_SinkWorker(s, info, int(getattr(s, "queue_samples", None) or queue_samples), poll_s) for s in sinks]
+    for w in workers:
+        w.thread.start()
+    return workers
 
 
 # --- what procedures hold -------------------------------------------------------------------
@@ -216,6 +269,7 @@ class Recorder:
         flush_interval_s: float,
         queue_samples: int,
         poll_s: float,
+        host: _HostLink | None = None,
     ) -> None:
         self.info = info
         self._layout = info.layout
@@ -230,11 +284,15 @@ class Recorder:
         self._events = 0
         self._closed = False
         self._t0_wall = time.monotonic()
-        self._workers = [
-            _SinkWorker(s, info, int(getattr(s, "queue_samples", None) or queue_samples), poll_s) for s in sinks
-        ]
-        for w in self._workers:
-            w.thread.start()
+        self._workers: list[Any]
+        if host is not None:  # the sinks live in the host process
+            host.begin(info)
+            self._workers = [host]
+            self._finish = host.finish
+        else:
+            workers = _start_workers(sinks, info, queue_samples, poll_s)
+            self._workers = workers
+            self._finish = functools.partial(_finish_workers, workers, info)
 
     # -- the hot path --------------------------------------------------------------------------
     def sample(
@@ -396,31 +454,7 @@ class Recorder:
             raise LifecycleError(f"run {self.info.name!r} is already closed")
         self._handoff(None)
         self._closed = True
-        syncs = []
-        for w in self._workers:
-            s = _Sync(self._next_index)
-            w.offer_item(s)
-            syncs.append(s)
-        deadline = time.monotonic() + timeout_s
-        for w, s in zip(self._workers, syncs):
-            if not s.done.wait(max(0.0, deadline - time.monotonic())):
-                w.error = w.error or f"sink did not drain within {timeout_s} s"
-        summary = RunSummary(
-            name=self.info.name,
-            run_id=self.info.run_id,
-            samples=self._next_index,
-            events=self._events,
-            lost=max((w.lost for w in self._workers), default=0),
-            lost_by_sink={w.sink.name: w.lost for w in self._workers},
-            sink_errors={w.sink.name: w.error for w in self._workers if w.error},
-            path=next((w.sink.path for w in self._workers if w.sink.path), None),
-            duration_s=time.monotonic() - self._t0_wall,
-        )
-        for w in self._workers:
-            w.offer_item(summary)
-        for w in self._workers:
-            w.thread.join(max(0.0, deadline - time.monotonic()))
-        return summary
+        return self._finish(self._next_index, self._events, time.monotonic() - self._t0_wall, timeout_s)
 
     def __enter__(self) -> Recorder:
         return self
@@ -475,6 +509,8 @@ class Publisher:
         flush_interval_s: float = 0.05,
         queue_samples: int = 1 << 20,
         poll_s: float = 0.005,
+        process: bool = False,
+        queue_bytes: int = 64 << 20,
     ) -> None:
         if batch_size < 1:
             raise DataError(f"batch_size must be >= 1, got {batch_size}")
@@ -484,6 +520,21 @@ class Publisher:
         self._opts = dict(
             batch_size=batch_size, flush_interval_s=flush_interval_s, queue_samples=queue_samples, poll_s=poll_s
         )
+        self._host: _HostLink | None = None
+        if process:
+            self._host = _HostLink(self._factories, queue_samples, poll_s, queue_bytes)
+
+    def close(self) -> None:
+        """Stop the sink-host process (``process=True``); thread-mode publishers hold nothing."""
+        if self._host is not None:
+            self._host.shutdown()
+            self._host = None
+
+    def __enter__(self) -> Publisher:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
 
     def begin_run(
         self,
@@ -507,5 +558,220 @@ class Publisher:
             bridge_info=bridge_info,
             sample_rate_hz=sample_rate_hz,
         )
+        if self._host is not None:
+            if self._host.error is not None:
+                raise LifecycleError(f"cannot begin run {name!r}: {self._host.error}")
+            return Recorder(info, [], host=self._host, **self._opts)  # type: ignore[arg-type]
         sinks = [f() for f in self._factories]
         return Recorder(info, sinks, **self._opts)  # type: ignore[arg-type]
+
+
+# --- sinks in their own process -------------------------------------------------------------
+# Frames on the data pipe: uint32 length, one kind byte, payload.
+#   b"N": <QI first_index, n> + n rows of float64
+#   b"P": a pickled control object: first (factories, queue_samples, poll_s), then
+#         ("begin", RunInfo), Event, ("close", samples, events, duration_s, timeout_s), ("quit",)
+_F_NUMPY, _F_PICKLE = b"N", b"P"
+_F_SETPIPE_SZ = 1031  # fcntl command (Linux)
+
+
+def _frame(kind: bytes, payload: bytes) -> bytes:
+    return struct.pack("<I", len(payload)) + kind + payload
+
+
+class _HostLink:
+    """The loop side of a sink-host process: frames written without blocking, bounded in bytes.
+
+    Batches that do not fit in ``queue_bytes`` are dropped (the host's sinks see the gap and
+    count and record it); control frames and events are always kept.
+    """
+
+    def __init__(self, factories: Sequence[SinkFactory], queue_samples: int, poll_s: float, queue_bytes: int) -> None:
+        try:
+            blob = pickle.dumps(list(factories))
+        except Exception as exc:
+            raise ConfigError(
+                f"process=True needs picklable sink factories (e.g. functools.partial(McapSink, dir)): {exc}"
+            ) from exc
+        env = {**os.environ, "PYTHONPATH": os.pathsep.join(p for p in sys.path if p)}
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "piezo_hil.telemetry._host"],
+            stdin=subprocess.PIPE,
+            stdout=subprocess.PIPE,
+            env=env,
+            bufsize=0,
+        )
+        assert self.proc.stdin is not None and self.proc.stdout is not None
+        self._fd = self.proc.stdin.fileno()
+        self._back_fd = self.proc.stdout.fileno()
+        try:
+            fcntl.fcntl(self._fd, _F_SETPIPE_SZ, 1 << 20)
+        except OSError:
+            pass
+        self._cap = queue_bytes
+        self._pending: deque[memoryview] = deque()
+        self._pending_bytes = 0
+        self.error: str | None = None
+        self.offer_item((blob, queue_samples, poll_s))
+        os.set_blocking(self._fd, False)
+        self._drain(10.0)
+        if self._recv(60.0) != "ready":
+            self.proc.kill()
+            raise LifecycleError(f"telemetry host process did not start: {self.error or 'no answer in 60 s'}")
+
+    def _recv(self, timeout_s: float) -> Any:
+        """One pickled reply from the host (None on timeout or if it died)."""
+        deadline = time.monotonic() + timeout_s
+        buf = b""
+        need = 4
+        while len(buf) < need:
+            left = deadline - time.monotonic()
+            if left <= 0 or not select.select([self._back_fd], [], [], left)[0]:
+                return None
+            chunk = os.read(self._back_fd, need - len(buf))
+            if not chunk:
+                self.error = self.error or f"telemetry host process exited (code {self.proc.poll()})"
+                return None
+            buf += chunk
+            if need == 4 and len(buf) == 4:
+                need = 4 + struct.unpack("<I", buf)[0]
+        return pickle.loads(buf[4:])
+
+    # called from the loop's thread
+    def offer(self, batch: _Batch) -> None:
+        # one C pass over the rows (numpy scalars included); marshal would turn those into bytes
+        arr = np.fromiter(itertools.chain.from_iterable(batch.rows), np.float64)
+        frame = _frame(_F_NUMPY, struct.pack("<QI", batch.first_index, batch.n) + arr.tobytes())
+        if self._pending_bytes + len(frame) > self._cap:
+            return  # dropped: the host sees the index gap, counts and records it
+        self._push(frame)
+
+    def offer_item(self, item: Any) -> None:
+        self._push(_frame(_F_PICKLE, pickle.dumps(item)))
+
+    def _push(self, frame: bytes) -> None:
+        if self.error is not None:
+            return
+        self._pending.append(memoryview(frame))
+        self._pending_bytes += len(frame)
+        self._pump()
+
+    def _pump(self) -> None:
+        while self._pending:
+            mv = self._pending[0]
+            try:
+                k = os.write(self._fd, mv)
+            except BlockingIOError:
+                return
+            except OSError as exc:
+                self.error = f"telemetry host process is gone ({exc})"
+                self._pending.clear()
+                self._pending_bytes = 0
+                return
+            self._pending_bytes -= k
+            if k == len(mv):
+                self._pending.popleft()
+            else:
+                self._pending[0] = mv[k:]
+
+    def _drain(self, timeout_s: float) -> None:
+        deadline = time.monotonic() + timeout_s
+        while self._pending and self.error is None and time.monotonic() < deadline:
+            self._pump()
+            if self._pending:
+                select.select([], [self._fd], [], 0.05)
+
+    # run boundaries (not on the hot path)
+    def begin(self, info: RunInfo) -> None:
+        self._info = info
+        self.offer_item(("begin", info))
+
+    def finish(self, samples: int, events: int, duration_s: float, timeout_s: float) -> RunSummary:
+        self.offer_item(("close", samples, events, duration_s, timeout_s))
+        self._drain(timeout_s)
+        reply = self._recv(timeout_s + 5.0) if self.error is None else None
+        if isinstance(reply, RunSummary):
+            return reply
+        err = self.error or f"telemetry host process did not answer within {timeout_s} s"
+        return RunSummary(self._info.name, self._info.run_id, samples, events, samples, {"host": samples},
+                          {"host": err}, None, duration_s)
+
+    def shutdown(self, timeout_s: float = 10.0) -> None:
+        if self.proc.poll() is None:
+            self.offer_item(("quit",))
+            self._drain(timeout_s)
+            try:
+                self.proc.wait(timeout_s)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+        for f in (self.proc.stdin, self.proc.stdout):
+            if f is not None:
+                f.close()
+
+
+def _host_main() -> None:
+    """The sink-host process (``python -m piezo_hil.telemetry._host``): frames on stdin, replies on stdout."""
+    back = os.dup(1)
+    os.dup2(2, 1)  # anything a sink prints goes to stderr, not into the reply channel
+    fd = 0
+
+    def reply(obj: Any) -> None:
+        data = memoryview(struct.pack("<I", len(pickle.dumps(obj))) + pickle.dumps(obj))
+        while data:
+            data = data[os.write(back, data) :]
+
+    factories: list[Any] = []
+    queue_samples, poll_s = 1 << 20, 0.005
+    started = False
+    buf = bytearray()
+    workers: list[_SinkWorker] | None = None
+    info: RunInfo | None = None
+    width = 0
+    last_index = 0
+    while True:
+        data = os.read(fd, 1 << 20)
+        if not data:  # the loop's process went away: finish an open run so its file is complete
+            if workers is not None and info is not None:
+                _finish_workers(workers, info, last_index, 0, 0.0, 60.0)
+            return
+        buf += data
+        off = 0
+        while len(buf) - off >= 5:
+            (n,) = struct.unpack_from("<I", buf, off)
+            if len(buf) - off < 5 + n:
+                break
+            kind = buf[off + 4 : off + 5]
+            payload = bytes(buf[off + 5 : off + 5 + n])
+            off += 5 + n
+            if kind == _F_NUMPY and workers is not None:
+                first, cnt = struct.unpack_from("<QI", payload)
+                batch = _Batch(first, cnt, np.frombuffer(payload, np.float64, offset=12).reshape(cnt, width))
+            elif kind == _F_PICKLE:
+                obj = pickle.loads(payload)
+                if not started:
+                    blob, queue_samples, poll_s = obj
+                    factories = pickle.loads(blob)
+                    started = True
+                    reply("ready")
+                elif isinstance(obj, Event):
+                    for w in workers or ():
+                        w.offer_item(obj)
+                elif obj[0] == "begin":
+                    info = obj[1]
+                    width = info.layout.width
+                    workers = _start_workers([f() for f in factories], info, queue_samples, poll_s)
+                    last_index = 0
+                elif obj[0] == "close" and workers is not None and info is not None:
+                    _, samples, events, duration_s, timeout_s = obj
+                    reply(_finish_workers(workers, info, samples, events, duration_s, timeout_s))
+                    workers, info = None, None
+                elif obj[0] == "quit":
+                    return
+                continue
+            else:
+                continue
+            last_index = batch.first_index + batch.n
+            for w in workers:
+                w.offer(batch)
+        del buf[:off]

@@ -121,7 +121,7 @@ def test_slow_sink_loses_samples_counted_while_mcap_keeps_all(tmp_path: Path) ->
     assert lost > 0 and s.lost == lost
     assert sum(n for _, n in slow.blocks) + lost == 40_000  # every sample either written or counted
     assert sum(c for _, c, _ in slow.losses) == lost  # and the sink was told of every gap
-    assert all(r == "sink queue full" for _, _, r in slow.losses)
+    assert all(r == "queue full" for _, _, r in slow.losses)
     run = load_run(s.path)
     assert np.array_equal(run.index, np.arange(40_000))
     assert run.summary["lost_by_sink"] == {"slow": lost, "mcap": 0}

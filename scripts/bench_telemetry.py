@@ -1,0 +1,227 @@
+#!/usr/bin/env python3
+"""Telemetry cost and throughput, measured side by side in one process.
+
+1. Loop overhead: a realistic control tick (reference, plant, ARC-like controller with four
+   parameter estimates, about 10-20 µs of Python) run with recording off, with the
+   NullRecorder, with the MCAP sink, the Rerun sink (saving an .rrd) and both. Repetitions
+   are interleaved (off, mcap, rerun, both, off, ...) so that machine load hits all alike.
+2. Sustained rate: the same loop paced at 50 kHz wall clock for a few seconds, both sinks on,
+   15 fields per sample: samples produced, lost, and the late-tick fraction.
+3. Sink capacity: how many samples/s each sink's worker can write (blocks fed directly).
+
+Usage: PYTHONPATH=. python scripts/bench_telemetry.py [--ticks 100000] [--reps 3] [--paced-s 5]
+Timings depend on the machine and its load; they are printed, never asserted.
+"""
+
+from __future__ import annotations
+
+import argparse
+import functools
+import math
+import os
+import statistics
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+os.environ.setdefault("CI", "1")  # no Rerun analytics
+
+import numpy as np  # noqa: E402
+
+from piezo_hil.telemetry.mcap_sink import McapSink  # noqa: E402
+from piezo_hil.telemetry.publisher import NullRecorder, Publisher, RunInfo, SampleBlock  # noqa: E402
+from piezo_hil.telemetry.rerun_sink import RerunSink  # noqa: E402
+from piezo_hil.telemetry.schema import SampleLayout  # noqa: E402
+
+FS = 50_000.0
+DT = 1.0 / FS
+TERMS = ("u_a", "u_s1", "u_s2", "s")
+THETA = ("theta_1", "theta_2", "theta_3", "theta_4")
+
+
+class Loop:
+    """A first-order stage (τ = 152 µs, gain 1.2 µm/V) under an ARC-like law with 4 projected estimates."""
+
+    TAU_S, GAIN = 152e-6, 1.2
+
+    def __init__(self, inner: int) -> None:
+        self.inner = inner  # repeats of the controller arithmetic, to reach a realistic tick cost
+        self.y = 0.0
+        self.th = [self.TAU_S / self.GAIN, 1.0 / self.GAIN, 0.0, 0.0]
+        self.terms = dict.fromkeys(TERMS, 0.0)
+        self.alpha = 1.0 - math.exp(-DT / self.TAU_S)
+        self.noise = np.random.default_rng(0).normal(0.0, 0.003, 1 << 16).tolist()  # sensor noise, µm
+
+    def tick(self, i: int) -> tuple[float, float, float, float, float]:
+        t = i * DT
+        w = 2 * math.pi * 100.0
+        yd = 1.2 * (1 - math.cos(w * t))
+        yd_dot = 1.2 * w * math.sin(w * t)
+        y = self.y + self.noise[i & 0xFFFF]
+        th = self.th
+        u = u_a = u_s1 = u_s2 = s = 0.0
+        for _ in range(self.inner):
+            s = y - yd  # s = e for a first-order plant
+            phi = (yd_dot, yd, 1.0, math.tanh(y))
+            u_a = th[0] * phi[0] + th[1] * phi[1] + th[2] + th[3] * phi[3]
+            u_s1 = -0.5 * s
+            u_s2 = -0.01 * math.tanh(s / 0.01)
+            u = u_a + u_s1 + u_s2
+            for k in range(4):  # θ̂ update with projection onto [-10, 10]
+                v = th[k] - 1e-3 * phi[k] * s * DT
+                th[k] = -10.0 if v < -10.0 else (10.0 if v > 10.0 else v)
+        terms = self.terms
+        terms["u_a"], terms["u_s1"], terms["u_s2"], terms["s"] = u_a, u_s1, u_s2, s
+        self.y += self.alpha * (self.GAIN * u - self.y)  # exact discretisation of τ ẏ = g u − y
+        return t, u, y, yd, yd_dot
+
+
+def run_loop(loop: Loop, n: int, rec: Any, paced: bool = False) -> tuple[float, int]:
+    """(seconds of loop time, late ticks). rec=None: recording off."""
+    late = 0
+    t0 = time.perf_counter()
+    if rec is None:
+        for i in range(n):
+            loop.tick(i)
+            if paced:
+                late += _pace(t0, i)
+    else:
+        sample = rec.sample
+        terms, th = loop.terms, loop.th
+        for i in range(n):
+            t, u, y, yd, ydd = loop.tick(i)
+            rec.sample(t, u, y, y, yd, ydd, terms, th, 0)
+            if paced:
+                late += _pace(t0, i)
+        del sample
+    return time.perf_counter() - t0, late
+
+
+def _pace(t0: float, i: int) -> int:
+    target = t0 + (i + 1) * DT
+    now = time.perf_counter()
+    if now > target:
+        return 1
+    while time.perf_counter() < target:
+        pass
+    return 0
+
+
+def calibrate(target_us: float) -> int:
+    for inner in range(1, 40):
+        loop = Loop(inner)
+        dt, _ = run_loop(loop, 5000, None)
+        if dt / 5000 * 1e6 >= target_us:
+            return inner
+    return 40
+
+
+def make_publisher(kind: str, tmp: Path) -> Any:
+    mcap = functools.partial(McapSink, tmp)
+    rrd = functools.partial(RerunSink, save=tmp / "bench.rrd")
+    sinks = {"mcap": [mcap], "rerun": [rrd], "both": [mcap, rrd]}[kind]
+    return Publisher(sinks)
+
+
+def begin(pub: Publisher) -> Any:
+    return pub.begin_run("bench", term_names=TERMS, theta_names=THETA, sample_rate_hz=FS)
+
+
+def overhead(ticks: int, reps: int, inner: int, tmp: Path) -> None:
+    modes = ["off", "null", "mcap", "rerun", "both"]
+    res: dict[str, list[float]] = {m: [] for m in modes}
+    lost: dict[str, int] = {m: 0 for m in modes}
+    for _ in range(reps):
+        for m in modes:
+            loop = Loop(inner)
+            if m == "off":
+                dt, _ = run_loop(loop, ticks, None)
+            elif m == "null":
+                dt, _ = run_loop(loop, ticks, NullRecorder())
+            else:
+                rec = begin(make_publisher(m, tmp))
+                dt, _ = run_loop(loop, ticks, rec)
+                s = rec.close()
+                lost[m] += s.lost
+            res[m].append(dt / ticks * 1e6)
+    base = statistics.median(res["off"])
+    bmin = min(res["off"])
+    print(f"\n1. loop overhead ({ticks} ticks x {reps} interleaved reps; µs/tick, median and best rep)")
+    print(f"   {'mode':<8}{'median':>9}{'overhead':>10}{'best':>9}{'overhead':>10}{'lost':>7}")
+    for m in modes:
+        med, best = statistics.median(res[m]), min(res[m])
+        print(f"   {m:<8}{med:>9.2f}{(med / base - 1) * 100:>9.1f}%{best:>9.2f}{(best / bmin - 1) * 100:>9.1f}%{lost[m]:>7}")
+
+
+def sustained(seconds: float, inner: int, tmp: Path) -> None:
+    n = int(seconds * FS)
+    _, late_off = run_loop(Loop(inner), n, None, paced=True)
+    rec = begin(make_publisher("both", tmp))
+    dt, late = run_loop(Loop(inner), n, rec, paced=True)
+    t_close = time.perf_counter()
+    s = rec.close()
+    drain = time.perf_counter() - t_close
+    size = os.path.getsize(s.path) if s.path else 0
+    print(f"\n2. sustained: {n} samples x 15 fields paced at {FS / 1e3:.0f} kHz for {dt:.2f} s, MCAP + Rerun")
+    print(f"   rate {n / dt:,.0f} samples/s; lost {s.lost_by_sink}; late ticks {late / n * 100:.2f}% (recording off: {late_off / n * 100:.2f}%);"
+          f" drain at close {drain * 1e3:.0f} ms; MCAP {size / 1e6:.1f} MB ({size / n:.1f} B/sample)")
+
+
+def capacity(tmp: Path) -> None:
+    lay = SampleLayout(TERMS, THETA)
+    rng = np.random.default_rng(0)
+    n_blocks, bs = 400, 1024
+    rows = rng.normal(size=(bs, lay.width))
+    rows[:, 6] = 0
+    print("\n3. sink capacity (blocks of 1024 samples fed directly to the sink)")
+    for name, sink in (("mcap", McapSink(tmp)), ("rerun", RerunSink(save=tmp / "cap.rrd"))):
+        info = RunInfo("cap", "0" * 32, lay, time.time_ns(), sample_rate_hz=FS)
+        sink.open_run(info)
+        t0 = time.perf_counter()
+        for k in range(n_blocks):
+            r = rows.copy()
+            r[:, 0] = (k * bs + np.arange(bs)) * DT
+            sink.write_block(SampleBlock(k * bs, r))
+        from piezo_hil.telemetry.publisher import RunSummary
+
+        sink.close_run(RunSummary("cap", "", n_blocks * bs, 0, 0, {}, {}, None, 0.0))
+        dt = time.perf_counter() - t0
+        print(f"   {name:<6}{n_blocks * bs / dt:>14,.0f} samples/s  ({n_blocks * bs / dt / FS:.1f}x the 50 kHz stream)")
+    # and the hot path alone
+    rec = begin(Publisher([]))
+    terms = dict.fromkeys(TERMS, 0.5)
+    th = [1.0, 2.0, 3.0, 4.0]
+    m = 200_000
+    t0 = time.perf_counter()
+    for i in range(m):
+        rec.sample(i * DT, 1.0, 2.0, 3.0, 4.0, 5.0, terms, th, 0)
+    dt = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    for i in range(m):
+        pass
+    dt0 = time.perf_counter() - t0
+    rec.close()
+    print(f"   rec.sample alone (no sinks): {(dt - dt0) / m * 1e9:.0f} ns/call")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--ticks", type=int, default=60_000)
+    ap.add_argument("--reps", type=int, default=5)
+    ap.add_argument("--tick-us", type=float, default=15.0, help="target cost of the bare tick")
+    ap.add_argument("--paced-s", type=float, default=5.0)
+    a = ap.parse_args()
+    inner = calibrate(a.tick_us)
+    with tempfile.TemporaryDirectory() as d:
+        tmp = Path(d)
+        loop_us = run_loop(Loop(inner), 20_000, None)[0] / 20_000 * 1e6
+        print(f"bench_telemetry: tick = {inner} controller passes, {loop_us:.1f} µs bare (target {a.tick_us} µs);"
+              f" {os.cpu_count()} cores, load {os.getloadavg()[0]:.2f}")
+        overhead(a.ticks, a.reps, inner, tmp)
+        sustained(a.paced_s, inner, tmp)
+        capacity(tmp)
+
+
+if __name__ == "__main__":
+    main()
