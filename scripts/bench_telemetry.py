@@ -118,10 +118,12 @@ def calibrate(target_us: float) -> int:
 
 
 def make_publisher(kind: str, tmp: Path) -> Any:
+    """``mcap``, ``rerun``, ``both``: sinks in threads; ``mcap/p``, ``both/p``: in a host process."""
     mcap = functools.partial(McapSink, tmp)
     rrd = functools.partial(RerunSink, save=tmp / "bench.rrd")
-    sinks = {"mcap": [mcap], "rerun": [rrd], "both": [mcap, rrd]}[kind]
-    return Publisher(sinks)
+    base, _, proc = kind.partition("/")
+    sinks = {"mcap": [mcap], "rerun": [rrd], "both": [mcap, rrd]}[base]
+    return Publisher(sinks, process=proc == "p")
 
 
 def begin(pub: Publisher) -> Any:
@@ -129,9 +131,10 @@ def begin(pub: Publisher) -> Any:
 
 
 def overhead(ticks: int, reps: int, inner: int, tmp: Path) -> None:
-    modes = ["off", "null", "mcap", "rerun", "both"]
+    modes = ["off", "null", "mcap", "rerun", "both", "mcap/p", "both/p"]
     res: dict[str, list[float]] = {m: [] for m in modes}
     lost: dict[str, int] = {m: 0 for m in modes}
+    pubs = {m: make_publisher(m, tmp) for m in modes if m not in ("off", "null")}
     for _ in range(reps):
         for m in modes:
             loop = Loop(inner)
@@ -140,11 +143,13 @@ def overhead(ticks: int, reps: int, inner: int, tmp: Path) -> None:
             elif m == "null":
                 dt, _ = run_loop(loop, ticks, NullRecorder())
             else:
-                rec = begin(make_publisher(m, tmp))
+                rec = begin(pubs[m])
                 dt, _ = run_loop(loop, ticks, rec)
                 s = rec.close()
                 lost[m] += s.lost
             res[m].append(dt / ticks * 1e6)
+    for pub in pubs.values():
+        pub.close()
     base = statistics.median(res["off"])
     bmin = min(res["off"])
     print(f"\n1. loop overhead ({ticks} ticks x {reps} interleaved reps; µs/tick, median and best rep)")
@@ -157,15 +162,19 @@ def overhead(ticks: int, reps: int, inner: int, tmp: Path) -> None:
 def sustained(seconds: float, inner: int, tmp: Path) -> None:
     n = int(seconds * FS)
     _, late_off = run_loop(Loop(inner), n, None, paced=True)
-    rec = begin(make_publisher("both", tmp))
-    dt, late = run_loop(Loop(inner), n, rec, paced=True)
-    t_close = time.perf_counter()
-    s = rec.close()
-    drain = time.perf_counter() - t_close
-    size = os.path.getsize(s.path) if s.path else 0
-    print(f"\n2. sustained: {n} samples x 15 fields paced at {FS / 1e3:.0f} kHz for {dt:.2f} s, MCAP + Rerun")
-    print(f"   rate {n / dt:,.0f} samples/s; lost {s.lost_by_sink}; late ticks {late / n * 100:.2f}% (recording off: {late_off / n * 100:.2f}%);"
-          f" drain at close {drain * 1e3:.0f} ms; MCAP {size / 1e6:.1f} MB ({size / n:.1f} B/sample)")
+    print(f"\n2. sustained: {n} samples x 15 fields paced at {FS / 1e3:.0f} kHz, MCAP + Rerun"
+          f" (late ticks with recording off: {late_off / n * 100:.2f}%)")
+    for kind in ("both", "both/p"):
+        pub = make_publisher(kind, tmp)
+        rec = begin(pub)
+        dt, late = run_loop(Loop(inner), n, rec, paced=True)
+        t_close = time.perf_counter()
+        s = rec.close()
+        drain = time.perf_counter() - t_close
+        pub.close()
+        size = os.path.getsize(s.path) if s.path else 0
+        print(f"   {kind:<7} {n / dt:,.0f} samples/s over {dt:.2f} s; lost {s.lost_by_sink}; late ticks"
+              f" {late / n * 100:.2f}%; drain at close {drain * 1e3:.0f} ms; MCAP {size / 1e6:.1f} MB ({size / n:.1f} B/sample)")
 
 
 def capacity(tmp: Path) -> None:
