@@ -77,9 +77,13 @@ class Loop:
         return t, u, y, yd, yd_dot
 
 
+_CPU: list[float] = []  # CPU time of the loop's own thread in the last run_loop, s
+
+
 def run_loop(loop: Loop, n: int, rec: Any, paced: bool = False) -> tuple[float, int]:
     """(seconds of loop time, late ticks). rec=None: recording off."""
     late = 0
+    c0 = time.thread_time()
     t0 = time.perf_counter()
     if rec is None:
         for i in range(n):
@@ -95,7 +99,9 @@ def run_loop(loop: Loop, n: int, rec: Any, paced: bool = False) -> tuple[float, 
             if paced:
                 late += _pace(t0, i)
         del sample
-    return time.perf_counter() - t0, late
+    dt = time.perf_counter() - t0
+    _CPU[:] = [time.thread_time() - c0]
+    return dt, late
 
 
 def _pace(t0: float, i: int) -> int:
@@ -133,6 +139,7 @@ def begin(pub: Publisher) -> Any:
 def overhead(ticks: int, reps: int, inner: int, tmp: Path) -> None:
     modes = ["off", "null", "mcap", "rerun", "both", "mcap/p", "both/p"]
     res: dict[str, list[float]] = {m: [] for m in modes}
+    cpu: dict[str, list[float]] = {m: [] for m in modes}
     lost: dict[str, int] = {m: 0 for m in modes}
     pubs = {m: make_publisher(m, tmp) for m in modes if m not in ("off", "null")}
     for _ in range(reps):
@@ -148,15 +155,19 @@ def overhead(ticks: int, reps: int, inner: int, tmp: Path) -> None:
                 s = rec.close()
                 lost[m] += s.lost
             res[m].append(dt / ticks * 1e6)
+            cpu[m].append(_CPU[0] / ticks * 1e6)
     for pub in pubs.values():
         pub.close()
     base = statistics.median(res["off"])
     bmin = min(res["off"])
-    print(f"\n1. loop overhead ({ticks} ticks x {reps} interleaved reps; µs/tick, median and best rep)")
-    print(f"   {'mode':<8}{'median':>9}{'overhead':>10}{'best':>9}{'overhead':>10}{'lost':>7}")
+    cbase = statistics.median(cpu["off"])
+    print(f"\n1. loop overhead ({ticks} ticks x {reps} interleaved reps; µs/tick of wall clock, median and best")
+    print("   rep, and CPU time of the loop's own thread, median; m/p: sinks in threads / host process)")
+    print(f"   {'mode':<8}{'median':>9}{'overhead':>10}{'best':>9}{'overhead':>10}{'loop CPU':>10}{'overhead':>10}{'lost':>6}")
     for m in modes:
-        med, best = statistics.median(res[m]), min(res[m])
-        print(f"   {m:<8}{med:>9.2f}{(med / base - 1) * 100:>9.1f}%{best:>9.2f}{(best / bmin - 1) * 100:>9.1f}%{lost[m]:>7}")
+        med, best, c = statistics.median(res[m]), min(res[m]), statistics.median(cpu[m])
+        print(f"   {m:<8}{med:>9.2f}{(med / base - 1) * 100:>9.1f}%{best:>9.2f}{(best / bmin - 1) * 100:>9.1f}%"
+              f"{c:>10.2f}{(c / cbase - 1) * 100:>9.1f}%{lost[m]:>6}")
 
 
 def sustained(seconds: float, inner: int, tmp: Path) -> None:

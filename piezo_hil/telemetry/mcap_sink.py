@@ -107,7 +107,7 @@ class McapSink:
         chunk_size: int = 1 << 20,
         compression: str = "zstd",
         flush_s: float = 1.0,
-        json_rate_hz: float = 1000.0,
+        json_rate_hz: float = 250.0,
     ) -> None:
         comp = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}
         if compression not in comp:
@@ -127,6 +127,7 @@ class McapSink:
         self._stride = 0  # decimation stride of the JSON channel (0: not known yet)
         self._last_flush = 0.0
         self._t_last_s = 0.0
+        self._dec_pending: SampleBlock | None = None
 
     @property
     def path(self) -> str | None:
@@ -168,6 +169,7 @@ class McapSink:
         if self._json_rate_hz > 0:
             dsid = w.register_schema("piezo_hil.Sample", "jsonschema", json.dumps(decimated_schema(lay)).encode())
             self._ch_dec = w.register_channel(DECIMATED_TOPIC, "json", dsid)
+            self._tpl = self._json_template()
             if info.sample_rate_hz:
                 self._stride = max(1, int(round(info.sample_rate_hz / self._json_rate_hz)))
         w.add_metadata(
@@ -206,34 +208,62 @@ class McapSink:
             self._write_decimated(block)
         self._maybe_flush()
 
+    def _json_template(self) -> str:
+        """A %-format for one finite sample: the JSON of :func:`decimated_schema`, built once per run."""
+        lay = self._layout
+        core = ",".join(f'"{f}":%d' if f == "flags" else f'"{f}":%r' for f in CORE_FIELDS)
+        terms = ",".join(f"{json.dumps(n)}:%r" for n in lay.term_names)
+        theta = ",".join(f"{json.dumps(n)}:%r" for n in lay.theta_names)
+        tpl = '{"timestamp":{"sec":%d,"nsec":%d},"index":%d,' + core + ',"e_um":%r,'
+        return tpl + '"terms":{' + terms + '},"theta":{' + theta + "}}"
+
     def _write_decimated(self, block: SampleBlock) -> None:
-        rows = block.rows
-        if self._stride == 0:
+        if self._stride == 0:  # the rate is not known: learn it from the first two samples
+            first = self._dec_pending
+            if first is not None and first.first_index + first.n == block.first_index:
+                block = SampleBlock(first.first_index, np.concatenate([first.rows, block.rows]))
+            self._dec_pending = None
             if block.n < 2:
+                self._dec_pending = block
                 return
-            dt = (rows[-1, 0] - rows[0, 0]) / (block.n - 1)
+            dt = (block.rows[1, 0] - block.rows[0, 0])
             self._stride = max(1, int(round(1.0 / (dt * self._json_rate_hz)))) if dt > 0 else 1
+        rows = block.rows
         s = self._stride
         start = (-block.first_index) % s
+        sub = rows[start::s]
+        if not len(sub):
+            return
         lay = self._layout
         nt = len(lay.term_names)
         base = len(CORE_FIELDS)
         w = self._w
         assert w is not None and self._ch_dec is not None
-        for k in range(start, block.n, s):
-            r = [None if v != v else v for v in rows[k].tolist()]  # NaN -> null (JSON has no NaN)
-            t_ns = self._time_ns(r[0] or 0.0)
-            e = None if r[2] is None or r[4] is None else r[2] - r[4]
-            msg = {
-                "timestamp": {"sec": t_ns // 1_000_000_000, "nsec": t_ns % 1_000_000_000},
-                "index": block.first_index + k,
-                **{f: r[i] for i, f in enumerate(CORE_FIELDS)},
-                "e_um": e,
-                "terms": dict(zip(lay.term_names, r[base : base + nt])),
-                "theta": dict(zip(lay.theta_names, r[base + nt :])),
-            }
-            msg["flags"] = int(msg["flags"] or 0)
-            w.add_message(self._ch_dec, t_ns, json.dumps(msg).encode(), t_ns)
+        tpl = self._tpl
+        t_ns = self._t0_ns + np.maximum(0, np.round(sub[:, 0] * 1e9)).astype(np.int64)
+        finite = np.isfinite(sub).all(axis=1)
+        e = sub[:, 2] - sub[:, 4]
+        vals = sub.tolist()
+        for k, r in enumerate(vals):
+            tn = int(t_ns[k])
+            idx = block.first_index + start + k * s
+            if finite[k]:
+                r[6] = int(r[6])
+                text = tpl % (tn // 1_000_000_000, tn % 1_000_000_000, idx, *r[:base], float(e[k]), *r[base:])
+            else:  # NaN/inf are not JSON: write null through the json module
+                rr = [None if not math.isfinite(v) else v for v in r]
+                ek = float(e[k])
+                msg = {
+                    "timestamp": {"sec": tn // 1_000_000_000, "nsec": tn % 1_000_000_000},
+                    "index": idx,
+                    **{f: rr[i] for i, f in enumerate(CORE_FIELDS)},
+                    "e_um": ek if math.isfinite(ek) else None,
+                    "terms": dict(zip(lay.term_names, rr[base : base + nt])),
+                    "theta": dict(zip(lay.theta_names, rr[base + nt :])),
+                }
+                msg["flags"] = int(msg["flags"] or 0)
+                text = json.dumps(msg, separators=(",", ":"))
+            w.add_message(self._ch_dec, tn, text.encode(), tn)
 
     def _maybe_flush(self) -> None:
         now = time.monotonic()

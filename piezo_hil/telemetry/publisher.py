@@ -341,6 +341,9 @@ class Recorder:
         if len(rows) >= self._batch_size or t_s >= self._t_next:
             self._handoff(t_s)
 
+    def _sample_closed(self, *args: Any, **kwargs: Any) -> None:
+        raise LifecycleError(f"run {self.info.name!r} is closed; begin a new run to record more")
+
     def _check_first(self, terms: Any, theta: Any) -> None:
         if self._closed:
             raise LifecycleError(f"run {self.info.name!r} is closed; begin a new run to record more")
@@ -454,6 +457,7 @@ class Recorder:
             raise LifecycleError(f"run {self.info.name!r} is already closed")
         self._handoff(None)
         self._closed = True
+        self.sample = self._sample_closed  # type: ignore[method-assign]
         return self._finish(self._next_index, self._events, time.monotonic() - self._t0_wall, timeout_s)
 
     def __enter__(self) -> Recorder:

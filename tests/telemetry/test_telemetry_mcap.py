@@ -101,8 +101,8 @@ def test_every_sample_reads_back_exactly(tmp_path: Path) -> None:
     assert run.run["software_version"] == piezo_hil.__version__
     assert run.summary == {**run.summary, "samples": 60_000, "lost": 0, "lost_by_sink": {"mcap": 0}}
     assert run.losses == []
-    # 1 kHz decimated JSON channel for Foxglove: every 50th sample
-    assert run.decimated_count == 60_000 // 50
+    # 250 Hz decimated JSON channel for Foxglove: every 200th sample
+    assert run.decimated_count == 60_000 // 200
 
 
 def test_file_layout_is_chunked_compressed_indexed_with_schemas(tmp_path: Path) -> None:
@@ -124,14 +124,29 @@ def test_file_layout_is_chunked_compressed_indexed_with_schemas(tmp_path: Path) 
         }
         names = {a.name for a in reader.iter_attachments()}
         assert names == {"config.json", "model.json", "bridge.json"}
+        dec = []
         for schema, channel, msg in reader.iter_messages(topics=["/samples/decimated", "/events"]):
-            body = json.loads(msg.data)  # strict JSON: NaN would have been written as null
+            body = json.loads(msg.data, parse_constant=_no_nan)  # strict JSON: NaN must be null
+            if channel.topic == "/samples/decimated":
+                dec.append(body)
             assert set(body["timestamp"]) == {"sec", "nsec"}
             assert body["timestamp"]["sec"] * 10**9 + body["timestamp"]["nsec"] == msg.log_time
             assert json.loads(schema.data)["type"] == "object"
+        # the decimated samples carry the exact values (every 200th, from index 0), e and nulls for NaN
+        assert [b["index"] for b in dec] == list(range(0, 20_000, 200))
+        for b in dec:
+            i = b["index"]
+            assert b["u_v"] == d["u_v"][i] and b["flags"] == d["flags"][i]
+            assert b["e_um"] == d["y_um"][i] - d["yd_um"][i]
+            assert b["theta"]["θ̂ 3"] == d["theta"][i, 2] and b["terms"]["u_s2"] == d["terms"][i, 2]
+            assert b["y_true_um"] == (None if np.isnan(d["y_true_um"][i]) else d["y_true_um"][i])
         for schema, _, _ in reader.iter_messages(topics=["/samples"]):
             text = schema.data.decode()
             assert "float64[] theta_3" in text and "uint32[] flags" in text and "uint64 first_index" in text
+
+
+def _no_nan(token: str) -> float:
+    raise AssertionError(f"{token} in a JSON message: not valid JSON for Foxglove")
 
 
 def test_cdr_block_layout_matches_hand_encoding() -> None:
@@ -185,6 +200,8 @@ def test_bad_input_names_what_is_wrong(tmp_path: Path) -> None:
     assert s.samples == 1 and load_run(s.path).n == 1
     with pytest.raises(LifecycleError, match="closed"):
         rec.event("late", "after close")
+    with pytest.raises(LifecycleError, match="closed"):
+        rec.sample(1.0, 0, 0, 0, 0, 0, {"a": 1.0, "b": 2.0}, (1.0,))
     with pytest.raises(LifecycleError, match="already closed"):
         rec.close()
     with pytest.raises(ConfigError, match="compression 'gzip'"):
