@@ -59,7 +59,10 @@ class RunInfo:
 
 @dataclass(frozen=True)
 class SampleBlock:
-    """Consecutive samples ``first_index .. first_index + n - 1`` of a run, as a (n, width) array."""
+    """Consecutive samples ``first_index .. first_index + n - 1`` of a run, as a (n, width) array.
+
+    The array is shared by every sink of the run: read it, do not modify it.
+    """
 
     first_index: int
     rows: np.ndarray
@@ -115,6 +118,7 @@ class _Batch:
     first_index: int
     n: int
     rows: list[tuple[float, ...]] | np.ndarray
+    array: np.ndarray | None = None  # the rows converted once, shared by every sink's worker
 
 
 class _SinkWorker:
@@ -181,10 +185,14 @@ class _SinkWorker:
             self.expected = first_index
 
     def _block(self, b: _Batch) -> None:
-        if isinstance(b.rows, np.ndarray):
-            rows = b.rows
-        else:
-            rows = np.fromiter(itertools.chain.from_iterable(b.rows), np.float64, b.n * self._width)
+        rows = b.array
+        if rows is None:
+            if isinstance(b.rows, np.ndarray):
+                rows = b.rows
+            else:
+                rows = np.fromiter(itertools.chain.from_iterable(b.rows), np.float64, b.n * self._width)
+            rows.flags.writeable = False  # shared by every sink: read only
+            b.array = rows
         self.consumed += b.n
         self._note_gap(b.first_index, "queue full")
         self.expected = b.first_index + b.n
