@@ -64,6 +64,14 @@ def test_killed_writer_leaves_every_complete_chunk_readable(tmp_path: Path) -> N
         except Exception:
             indexed_ok = False
     assert not indexed_ok
+    # Rerun's independent reader agrees: refused as is, readable with recovery
+    env = {**os.environ, "CI": "1"}
+    rerun = str(Path(sys.executable).with_name("rerun"))
+    plain = subprocess.run([rerun, "mcap", "check", str(out)], env=env, capture_output=True, text=True, timeout=60)
+    assert plain.returncode != 0
+    rec = subprocess.run([rerun, "mcap", "check", "--recover", str(out)], env=env, capture_output=True, text=True,
+                         timeout=60)
+    assert rec.returncode == 0 and "/samples" in rec.stdout, rec.stdout + rec.stderr
     # ...our reader recovers every complete chunk and says the file was not finished
     run = load_run(out)
     assert not run.finished

@@ -241,3 +241,37 @@ def test_null_recorder_has_the_same_methods() -> None:
     rec.block(np.zeros(3), np.zeros(3), np.zeros(3))
     rec.event("phase", "x", a=1)
     assert rec.close().samples == 0
+
+
+RERUN = str(Path(__import__("sys").executable).with_name("rerun"))
+
+
+def test_rerun_independent_mcap_reader_decodes_every_sample(tmp_path: Path) -> None:
+    """Rerun's own (Rust) MCAP + ROS 2 CDR decoder reads the file and agrees on every value."""
+    import os
+    import subprocess
+
+    from rerun.chunk import RrdReader
+
+    env = {**os.environ, "CI": "1"}
+    d = _produce(9_000, seed=5)
+    s = _record(Publisher([functools.partial(McapSink, tmp_path)], batch_size=1000), d)
+    chk = subprocess.run([RERUN, "mcap", "check", s.path], env=env, capture_output=True, text=True, timeout=60)
+    assert chk.returncode == 0, chk.stdout + chk.stderr
+    rrd = tmp_path / "conv.rrd"
+    conv = subprocess.run([RERUN, "mcap", "convert", s.path, "-o", str(rrd)], env=env, capture_output=True,
+                          text=True, timeout=60)
+    assert conv.returncode == 0, conv.stdout + conv.stderr
+    blocks = []
+    for chunk in RrdReader(rrd).stream():
+        rb = chunk.to_record_batch()
+        col = "piezo_hil_msgs.msg.SampleBlock:message"
+        if str(chunk.entity_path) == "/samples" and col in rb.schema.names:
+            blocks += [m[0] for m in rb.column(col).to_pylist()]
+    blocks.sort(key=lambda b: b["first_index"])
+    cat = {k: np.concatenate([np.asarray(b[k]) for b in blocks]) for k in blocks[0] if k != "first_index"}
+    assert [b["first_index"] for b in blocks] == sorted({b["first_index"] for b in blocks})
+    assert np.array_equal(cat["u_v"], d["u_v"]) and np.array_equal(cat["yd_dot_um_s"], d["yd_dot_um_s"])
+    assert np.array_equal(cat["y_true_um"], d["y_true_um"], equal_nan=True)
+    assert np.array_equal(cat["flags"], d["flags"])
+    assert np.array_equal(cat["theta_3"], d["theta"][:, 2]) and np.array_equal(cat["term_u_s1"], d["terms"][:, 1])
