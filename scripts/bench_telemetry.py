@@ -19,6 +19,7 @@ import argparse
 import functools
 import math
 import os
+import random
 import statistics
 import tempfile
 import time
@@ -142,8 +143,12 @@ def overhead(ticks: int, reps: int, inner: int, tmp: Path) -> None:
     cpu: dict[str, list[float]] = {m: [] for m in modes}
     lost: dict[str, int] = {m: 0 for m in modes}
     pubs = {m: make_publisher(m, tmp) for m in modes if m not in ("off", "null")}
+    order_rng = random.Random(1)
+    paired: dict[str, list[float]] = {m: [] for m in modes}
     for _ in range(reps):
-        for m in modes:
+        order = modes[:]
+        order_rng.shuffle(order)  # no mode always runs right after another
+        for m in order:
             loop = Loop(inner)
             if m == "off":
                 dt, _ = run_loop(loop, ticks, None)
@@ -156,17 +161,21 @@ def overhead(ticks: int, reps: int, inner: int, tmp: Path) -> None:
                 lost[m] += s.lost
             res[m].append(dt / ticks * 1e6)
             cpu[m].append(_CPU[0] / ticks * 1e6)
+        for m in modes:  # this rep's cost relative to this rep's recording-off run
+            paired[m].append(res[m][-1] / res["off"][-1] - 1)
     for pub in pubs.values():
         pub.close()
     base = statistics.median(res["off"])
     bmin = min(res["off"])
     cbase = statistics.median(cpu["off"])
-    print(f"\n1. loop overhead ({ticks} ticks x {reps} interleaved reps; µs/tick of wall clock, median and best")
-    print("   rep, and CPU time of the loop's own thread, median; m/p: sinks in threads / host process)")
-    print(f"   {'mode':<8}{'median':>9}{'overhead':>10}{'best':>9}{'overhead':>10}{'loop CPU':>10}{'overhead':>10}{'lost':>6}")
+    print(f"\n1. loop overhead ({ticks} ticks x {reps} reps in shuffled order). Wall clock µs/tick: median, best;")
+    print("   'paired': median over reps of (mode / recording off in the same rep) - 1; 'loop CPU': CPU time of")
+    print("   the loop's own thread per tick (median). mcap/rerun/both: sinks in threads; /p: in a host process.")
+    print(f"   {'mode':<8}{'median':>8}{'best':>8}{'overhead':>10}{'paired':>9}{'loop CPU':>10}{'overhead':>10}{'lost':>6}")
     for m in modes:
         med, best, c = statistics.median(res[m]), min(res[m]), statistics.median(cpu[m])
-        print(f"   {m:<8}{med:>9.2f}{(med / base - 1) * 100:>9.1f}%{best:>9.2f}{(best / bmin - 1) * 100:>9.1f}%"
+        pr = statistics.median(paired[m]) * 100
+        print(f"   {m:<8}{med:>8.2f}{best:>8.2f}{(best / bmin - 1) * 100:>9.1f}%{pr:>8.1f}%"
               f"{c:>10.2f}{(c / cbase - 1) * 100:>9.1f}%{lost[m]:>6}")
 
 
@@ -227,8 +236,8 @@ def capacity(tmp: Path) -> None:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--ticks", type=int, default=60_000)
-    ap.add_argument("--reps", type=int, default=5)
+    ap.add_argument("--ticks", type=int, default=40_000)
+    ap.add_argument("--reps", type=int, default=12)
     ap.add_argument("--tick-us", type=float, default=15.0, help="target cost of the bare tick")
     ap.add_argument("--paced-s", type=float, default=5.0)
     a = ap.parse_args()
