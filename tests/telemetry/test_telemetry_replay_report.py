@@ -151,3 +151,13 @@ def test_a_cut_off_file_reports_unfinished_and_still_replays(tmp_path: Path) -> 
         load_run(cut, strict=True)
     s = replay_to_rerun(cut, save=tmp_path / "cut.rrd")
     assert s.samples == run.n
+
+
+def test_report_of_an_open_loop_run_has_no_tracking_metrics(tmp_path: Path) -> None:
+    rec = Publisher([functools.partial(McapSink, tmp_path)]).begin_run("identify")
+    t = np.arange(5000) / 1e4
+    u = 4.5 + 4.5 * np.sin(2 * np.pi * t)
+    rec.block(t, u, 1.2 * u)
+    summary, figs, m = render_report(rec.close().path, tmp_path / "r")
+    assert m is None and "No reference" in summary.read_text()
+    assert {p.name for p in figs} == {"trajectory.png", "input.png", "loop.png"}
