@@ -115,6 +115,15 @@ def _pace(t0: float, i: int) -> int:
     return 0
 
 
+def _proc_cpu(pid: int) -> float:
+    """User + system CPU seconds of a process (Linux /proc)."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    except (OSError, IndexError, ValueError):
+        return float("nan")
+
+
 def calibrate(target_us: float) -> int:
     for inner in range(1, 40):
         loop = Loop(inner)
@@ -145,11 +154,15 @@ def overhead(ticks: int, reps: int, inner: int, tmp: Path) -> None:
     pubs = {m: make_publisher(m, tmp) for m in modes if m not in ("off", "null")}
     order_rng = random.Random(1)
     paired: dict[str, list[float]] = {m: [] for m in modes}
+    pcpu: dict[str, list[float]] = {m: [] for m in modes}  # CPU of the loop's process, run + close
+    hcpu: dict[str, list[float]] = {m: [] for m in modes}  # CPU of the sink-host process
     for _ in range(reps):
         order = modes[:]
         order_rng.shuffle(order)  # no mode always runs right after another
         for m in order:
             loop = Loop(inner)
+            host = pubs[m]._host if m in pubs else None
+            p0, h0 = time.process_time(), _proc_cpu(host.proc.pid) if host else 0.0
             if m == "off":
                 dt, _ = run_loop(loop, ticks, None)
             elif m == "null":
@@ -161,6 +174,8 @@ def overhead(ticks: int, reps: int, inner: int, tmp: Path) -> None:
                 lost[m] += s.lost
             res[m].append(dt / ticks * 1e6)
             cpu[m].append(_CPU[0] / ticks * 1e6)
+            pcpu[m].append((time.process_time() - p0) / ticks * 1e6)
+            hcpu[m].append(((_proc_cpu(host.proc.pid) if host else 0.0) - h0) / ticks * 1e6)
         for m in modes:  # this rep's cost relative to this rep's recording-off run
             paired[m].append(res[m][-1] / res["off"][-1] - 1)
     for pub in pubs.values():
@@ -177,6 +192,13 @@ def overhead(ticks: int, reps: int, inner: int, tmp: Path) -> None:
         pr = statistics.median(paired[m]) * 100
         print(f"   {m:<8}{med:>8.2f}{best:>8.2f}{(best / bmin - 1) * 100:>9.1f}%{pr:>8.1f}%"
               f"{c:>10.2f}{(c / cbase - 1) * 100:>9.1f}%{lost[m]:>6}")
+    pb = statistics.median(pcpu["off"])
+    print("\n   CPU per tick (µs, median; load-robust): all threads of the loop's process over run + close,")
+    print("   and the sink-host process. With sinks in threads their work shares the loop's interpreter lock.")
+    print(f"   {'mode':<8}{'process':>9}{'overhead':>10}{'host':>8}")
+    for m in modes:
+        pc, hc = statistics.median(pcpu[m]), statistics.median(hcpu[m])
+        print(f"   {m:<8}{pc:>9.2f}{(pc / pb - 1) * 100:>9.1f}%{hc:>8.2f}")
 
 
 def sustained(seconds: float, inner: int, tmp: Path) -> None:

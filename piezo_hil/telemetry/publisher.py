@@ -287,7 +287,7 @@ class Recorder:
         self._flush_interval_s = flush_interval_s
         self._rows: list[tuple[float, ...]] = []
         self._next_index = 0
-        self._t_next = -math.inf
+        self._t_next_box = [-math.inf]  # when the next time-based handoff is due (run time, s)
         self._t_last = 0.0
         self._events = 0
         self._closed = False
@@ -315,39 +315,39 @@ class Recorder:
         theta: Sequence[float] = (),
         flags: int = 0,
     ) -> None:
-        """Record one tick. The first call checks the shapes; later calls only append."""
+        """Record one tick. The first call checks the shapes and installs the fast path."""
         self._check_first(terms, theta)
-        self.sample = self._sample_fast  # type: ignore[method-assign]
-        self._sample_fast(t_s, u_v, y_um, y_true_um, yd_um, yd_dot_um_s, terms, theta, flags)
+        self.sample = self._make_fast(isinstance(terms, Mapping))  # type: ignore[method-assign]
+        self.sample(t_s, u_v, y_um, y_true_um, yd_um, yd_dot_um_s, terms, theta, flags)
 
-    def _sample_fast(
-        self,
-        t_s: float,
-        u_v: float,
-        y_um: float,
-        y_true_um: float | None,
-        yd_um: float,
-        yd_dot_um_s: float,
-        terms: Mapping[str, float] | Sequence[float] = (),
-        theta: Sequence[float] = (),
-        flags: int = 0,
-    ) -> None:
+    def _make_fast(self, mapping_terms: bool) -> Any:
+        """The per-tick path: one tuple appended to a list; everything it needs is a local."""
         rows = self._rows
-        rows.append(
-            (
-                t_s,
-                u_v,
-                y_um,
-                _NAN if y_true_um is None else y_true_um,
-                yd_um,
-                yd_dot_um_s,
-                flags,
-                *(terms.values() if type(terms) is dict else terms),
-                *theta,
-            )
-        )
-        if len(rows) >= self._batch_size or t_s >= self._t_next:
-            self._handoff(t_s)
+        append = rows.append
+        limit = self._batch_size
+        t_next = self._t_next_box
+        handoff = self._handoff
+        nan = _NAN
+
+        if mapping_terms:
+
+            def sample(t_s: float, u_v: float, y_um: float, y_true_um: float | None, yd_um: float,
+                       yd_dot_um_s: float, terms: Any = (), theta: Any = (), flags: int = 0) -> None:
+                append((t_s, u_v, y_um, nan if y_true_um is None else y_true_um, yd_um, yd_dot_um_s, flags,
+                        *terms.values(), *theta))
+                if len(rows) >= limit or t_s >= t_next[0]:
+                    handoff(t_s)
+
+        else:
+
+            def sample(t_s: float, u_v: float, y_um: float, y_true_um: float | None, yd_um: float,
+                       yd_dot_um_s: float, terms: Any = (), theta: Any = (), flags: int = 0) -> None:
+                append((t_s, u_v, y_um, nan if y_true_um is None else y_true_um, yd_um, yd_dot_um_s, flags,
+                        *terms, *theta))
+                if len(rows) >= limit or t_s >= t_next[0]:
+                    handoff(t_s)
+
+        return sample
 
     def _sample_closed(self, *args: Any, **kwargs: Any) -> None:
         raise LifecycleError(f"run {self.info.name!r} is closed; begin a new run to record more")
@@ -366,10 +366,10 @@ class Recorder:
 
     def _handoff(self, t_s: float | None) -> None:
         """Give the pending samples to the sinks; ``t_s`` (the latest time) restarts the flush clock."""
-        rows = self._rows
-        self._rows = []
+        rows = self._rows.copy()  # the list itself stays: the fast path holds its append
+        self._rows.clear()
         if t_s is not None:
-            self._t_next = t_s + self._flush_interval_s
+            self._t_next_box[0] = t_s + self._flush_interval_s
         n = len(rows)
         if n == 0:
             return
@@ -440,7 +440,7 @@ class Recorder:
         step = self._batch_size
         for i in range(0, n, step):
             chunk = [tuple(r) for r in mat[i : i + step].tolist()]
-            self._rows = chunk
+            self._rows.extend(chunk)
             self._handoff(None)
 
     def event(self, kind: str, message: str, **fields: Any) -> None:

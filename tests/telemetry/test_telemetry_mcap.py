@@ -275,3 +275,16 @@ def test_rerun_independent_mcap_reader_decodes_every_sample(tmp_path: Path) -> N
     assert np.array_equal(cat["y_true_um"], d["y_true_um"], equal_nan=True)
     assert np.array_equal(cat["flags"], d["flags"])
     assert np.array_equal(cat["theta_3"], d["theta"][:, 2]) and np.array_equal(cat["term_u_s1"], d["terms"][:, 1])
+
+
+def test_terms_as_any_mapping_or_sequence(tmp_path: Path) -> None:
+    from collections import OrderedDict
+    from types import MappingProxyType
+
+    pub = Publisher([functools.partial(McapSink, tmp_path)])
+    for terms in (OrderedDict(a=1.5, b=-2.0), MappingProxyType({"a": 1.5, "b": -2.0}), (1.5, -2.0), [1.5, -2.0]):
+        rec = pub.begin_run("m", term_names=("a", "b"))
+        for i in range(3):
+            rec.sample(i * 1e-3, 0.0, 0.0, 0.0, 0.0, 0.0, terms)
+        run = load_run(rec.close().path)
+        assert run.terms["a"].tolist() == [1.5] * 3 and run.terms["b"].tolist() == [-2.0] * 3, type(terms)
