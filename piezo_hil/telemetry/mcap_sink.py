@@ -7,8 +7,8 @@ Channels
 
 Stored beside the samples: metadata ``piezo_hil.run`` (name, id, software version, layout),
 ``piezo_hil.bridge`` (the bridge's identity) and, at the end, ``piezo_hil.summary`` (counts and
-losses); attachments ``config.json``, ``model.json``, ``bridge.json``. Chunks are zstd
-compressed and indexed; the writer closes the open chunk at least every ``flush_s`` so a killed
+losses); attachments ``config.json``, ``model.json``, ``bridge.json``. Chunks are lz4
+(or zstd) compressed and indexed; the writer closes the open chunk at least every ``flush_s`` so a killed
 writer leaves every closed chunk readable.
 """
 
@@ -105,7 +105,7 @@ class McapSink:
         *,
         path: str | Path | None = None,
         chunk_size: int = 1 << 20,
-        compression: str = "zstd",
+        compression: str = "lz4",
         flush_s: float = 1.0,
         json_rate_hz: float = 250.0,
     ) -> None:

@@ -105,15 +105,17 @@ def test_every_sample_reads_back_exactly(tmp_path: Path) -> None:
     assert run.decimated_count == 60_000 // 200
 
 
-def test_file_layout_is_chunked_compressed_indexed_with_schemas(tmp_path: Path) -> None:
+@pytest.mark.parametrize("compression", ["lz4", "zstd"])
+def test_file_layout_is_chunked_compressed_indexed_with_schemas(tmp_path: Path, compression: str) -> None:
     d = _produce(20_000, seed=2)
-    s = _record(Publisher([functools.partial(McapSink, tmp_path, chunk_size=64 * 1024)]), d, events_every=5000)
+    sink = functools.partial(McapSink, tmp_path, chunk_size=64 * 1024, compression=compression)
+    s = _record(Publisher([sink]), d, events_every=5000)
     with open(s.path, "rb") as f:
         reader = make_reader(f)
         summ = reader.get_summary()
         assert summ is not None and summ.statistics is not None
         assert len(summ.chunk_indexes) > 3
-        assert {c.compression for c in summ.chunk_indexes} == {"zstd"}
+        assert {c.compression for c in summ.chunk_indexes} == {compression}
         # Foxglove's indexed reader needs the message indexes of every chunk
         assert all(c.message_index_offsets for c in summ.chunk_indexes)
         enc = {ch.topic: (summ.schemas[ch.schema_id].encoding, ch.message_encoding) for ch in summ.channels.values()}
@@ -143,6 +145,7 @@ def test_file_layout_is_chunked_compressed_indexed_with_schemas(tmp_path: Path) 
         for schema, _, _ in reader.iter_messages(topics=["/samples"]):
             text = schema.data.decode()
             assert "float64[] theta_3" in text and "uint32[] flags" in text and "uint64 first_index" in text
+    _assert_same(load_run(s.path), d)
 
 
 def _no_nan(token: str) -> float:
