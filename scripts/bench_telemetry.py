@@ -219,6 +219,24 @@ def sustained(seconds: float, inner: int, tmp: Path) -> None:
               f" {late / n * 100:.2f}%; drain at close {drain * 1e3:.0f} ms; MCAP {size / 1e6:.1f} MB ({size / n:.1f} B/sample)")
 
 
+def end_to_end(tmp: Path, n: int = 500_000) -> None:
+    """Samples of 15 fields produced as fast as possible, until every sink has written them."""
+    print(f"\n   end to end: {n} samples x 15 fields recorded as fast as the loop can call rec.sample,")
+    print("   timed until close() returns (every sample written by every sink)")
+    terms = dict.fromkeys(TERMS, 0.5)
+    th = [1.0, 2.0, 3.0, 4.0]
+    for kind in ("mcap", "both", "mcap/p", "both/p"):
+        pub = make_publisher(kind, tmp)
+        rec = begin(pub)
+        t0 = time.perf_counter()
+        for i in range(n):
+            rec.sample(i * DT, 1e-3 * i, 2.0, 3.0, 4.0, 5.0, terms, th, 0)
+        s = rec.close()
+        dt = time.perf_counter() - t0
+        pub.close()
+        print(f"   {kind:<7} {n / dt:>10,.0f} samples/s ({n / dt / FS:.1f}x 50 kHz); lost {s.lost_by_sink}")
+
+
 def capacity(tmp: Path) -> None:
     lay = SampleLayout(TERMS, THETA)
     rng = np.random.default_rng(0)
@@ -271,6 +289,7 @@ def main() -> None:
               f" {os.cpu_count()} cores, load {os.getloadavg()[0]:.2f}")
         overhead(a.ticks, a.reps, inner, tmp)
         sustained(a.paced_s, inner, tmp)
+        end_to_end(tmp)
         capacity(tmp)
 
 
