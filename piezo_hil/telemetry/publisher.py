@@ -317,11 +317,16 @@ class Recorder:
     ) -> None:
         """Record one tick. The first call checks the shapes and installs the fast path."""
         self._check_first(terms, theta)
-        self.sample = self._make_fast(isinstance(terms, Mapping))  # type: ignore[method-assign]
+        fast = self._make_fast(isinstance(terms, Mapping), isinstance(theta, np.ndarray))
+        self.sample = fast  # type: ignore[method-assign]
         self.sample(t_s, u_v, y_um, y_true_um, yd_um, yd_dot_um_s, terms, theta, flags)
 
-    def _make_fast(self, mapping_terms: bool) -> Any:
-        """The per-tick path: one tuple appended to a list; everything it needs is a local."""
+    def _make_fast(self, mapping_terms: bool, array_theta: bool) -> Any:
+        """The per-tick path: one tuple appended to a list; everything it needs is a local.
+
+        The variant is chosen from the first sample: ``terms`` a mapping or a sequence, ``theta``
+        a numpy array (copied with ``tolist()``, which also gives plain floats) or a sequence.
+        """
         rows = self._rows
         append = rows.append
         limit = self._batch_size
@@ -329,25 +334,37 @@ class Recorder:
         handoff = self._handoff
         nan = _NAN
 
+        def sample_mt(t_s: float, u_v: float, y_um: float, y_true_um: float | None, yd_um: float,
+                      yd_dot_um_s: float, terms: Any = (), theta: Any = (), flags: int = 0) -> None:
+            append((t_s, u_v, y_um, nan if y_true_um is None else y_true_um, yd_um, yd_dot_um_s, flags,
+                    *terms.values(), *theta))
+            if len(rows) >= limit or t_s >= t_next[0]:
+                handoff(t_s)
+
+        def sample_ma(t_s: float, u_v: float, y_um: float, y_true_um: float | None, yd_um: float,
+                      yd_dot_um_s: float, terms: Any = (), theta: Any = (), flags: int = 0) -> None:
+            append((t_s, u_v, y_um, nan if y_true_um is None else y_true_um, yd_um, yd_dot_um_s, flags,
+                    *terms.values(), *theta.tolist()))
+            if len(rows) >= limit or t_s >= t_next[0]:
+                handoff(t_s)
+
+        def sample_st(t_s: float, u_v: float, y_um: float, y_true_um: float | None, yd_um: float,
+                      yd_dot_um_s: float, terms: Any = (), theta: Any = (), flags: int = 0) -> None:
+            append((t_s, u_v, y_um, nan if y_true_um is None else y_true_um, yd_um, yd_dot_um_s, flags,
+                    *terms, *theta))
+            if len(rows) >= limit or t_s >= t_next[0]:
+                handoff(t_s)
+
+        def sample_sa(t_s: float, u_v: float, y_um: float, y_true_um: float | None, yd_um: float,
+                      yd_dot_um_s: float, terms: Any = (), theta: Any = (), flags: int = 0) -> None:
+            append((t_s, u_v, y_um, nan if y_true_um is None else y_true_um, yd_um, yd_dot_um_s, flags,
+                    *terms, *theta.tolist()))
+            if len(rows) >= limit or t_s >= t_next[0]:
+                handoff(t_s)
+
         if mapping_terms:
-
-            def sample(t_s: float, u_v: float, y_um: float, y_true_um: float | None, yd_um: float,
-                       yd_dot_um_s: float, terms: Any = (), theta: Any = (), flags: int = 0) -> None:
-                append((t_s, u_v, y_um, nan if y_true_um is None else y_true_um, yd_um, yd_dot_um_s, flags,
-                        *terms.values(), *theta))
-                if len(rows) >= limit or t_s >= t_next[0]:
-                    handoff(t_s)
-
-        else:
-
-            def sample(t_s: float, u_v: float, y_um: float, y_true_um: float | None, yd_um: float,
-                       yd_dot_um_s: float, terms: Any = (), theta: Any = (), flags: int = 0) -> None:
-                append((t_s, u_v, y_um, nan if y_true_um is None else y_true_um, yd_um, yd_dot_um_s, flags,
-                        *terms, *theta))
-                if len(rows) >= limit or t_s >= t_next[0]:
-                    handoff(t_s)
-
-        return sample
+            return sample_ma if array_theta else sample_mt
+        return sample_sa if array_theta else sample_st
 
     def _sample_closed(self, *args: Any, **kwargs: Any) -> None:
         raise LifecycleError(f"run {self.info.name!r} is closed; begin a new run to record more")
@@ -580,10 +597,10 @@ class Publisher:
 
 # --- sinks in their own process -------------------------------------------------------------
 # Frames on the data pipe: uint32 length, one kind byte, payload.
-#   b"N": <QI first_index, n> + n rows of float64
+#   b"L": pickled (first_index, [row tuples])
 #   b"P": a pickled control object: first (factories, queue_samples, poll_s), then
 #         ("begin", RunInfo), Event, ("close", samples, events, duration_s, timeout_s), ("quit",)
-_F_NUMPY, _F_PICKLE = b"N", b"P"
+_F_ROWS, _F_PICKLE = b"L", b"P"
 _F_SETPIPE_SZ = 1031  # fcntl command (Linux)
 
 
@@ -651,9 +668,9 @@ class _HostLink:
 
     # called from the loop's thread
     def offer(self, batch: _Batch) -> None:
-        # one C pass over the rows (numpy scalars included); marshal would turn those into bytes
-        arr = np.fromiter(itertools.chain.from_iterable(batch.rows), np.float64)
-        frame = _frame(_F_NUMPY, struct.pack("<QI", batch.first_index, batch.n) + arr.tobytes())
+        # pickle is the cheapest correct serialisation of a list of float tuples here (about 2/3 of
+        # np.fromiter's cost; marshal is a little faster but turns numpy scalars into bytes)
+        frame = _frame(_F_ROWS, pickle.dumps((batch.first_index, batch.rows), protocol=5))
         if self._pending_bytes + len(frame) > self._cap:
             return  # dropped: the host sees the index gap, counts and records it
         self._push(frame)
@@ -756,9 +773,9 @@ def _host_main() -> None:
             kind = buf[off + 4 : off + 5]
             payload = bytes(buf[off + 5 : off + 5 + n])
             off += 5 + n
-            if kind == _F_NUMPY and workers is not None:
-                first, cnt = struct.unpack_from("<QI", payload)
-                batch = _Batch(first, cnt, np.frombuffer(payload, np.float64, offset=12).reshape(cnt, width))
+            if kind == _F_ROWS and workers is not None:
+                first, rows = pickle.loads(payload)
+                batch = _Batch(first, len(rows), rows)
             elif kind == _F_PICKLE:
                 obj = pickle.loads(payload)
                 if not started:
