@@ -8,6 +8,10 @@ sink's queue already holds ``queue_samples`` samples, the batch is dropped *for 
 counted, and the sink is told about the gap so it can write the loss into its recording.
 :meth:`Recorder.close` waits for the sinks to drain and returns a :class:`RunSummary` with the
 loss per sink.
+
+With ``Publisher(..., process=True)`` the sink workers run in a host process instead
+(``python -m piezo_hil.telemetry._host``): each batch is pickled into a non-blocking pipe, so
+the sinks' work never competes with the loop for the interpreter lock.
 """
 
 from __future__ import annotations

@@ -24,7 +24,7 @@ from mcap.stream_reader import StreamReader
 from piezo_hil.errors import DataError
 from piezo_hil.telemetry.mcap_sink import DECIMATED_TOPIC, EVENTS_TOPIC, SAMPLES_TOPIC
 from piezo_hil.telemetry.publisher import Event, RunInfo, RunSummary, SampleBlock
-from piezo_hil.telemetry.schema import CORE_FIELDS, FLOAT_CORE, LAYOUT_VERSION, SampleLayout
+from piezo_hil.telemetry.schema import FLOAT_CORE, LAYOUT_VERSION, SampleLayout
 
 #: What a cut-off file can raise while being read record by record.
 _READ_ERRORS = (McapError, struct.error, EOFError, ValueError, zlib.error, RuntimeError, KeyError)
