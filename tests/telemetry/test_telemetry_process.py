@@ -5,6 +5,7 @@ from __future__ import annotations
 import functools
 import os
 import signal
+import time
 from pathlib import Path
 
 import numpy as np
@@ -75,3 +76,47 @@ def test_a_dead_host_is_reported_and_the_loop_goes_on(tmp_path: Path) -> None:
 def test_process_mode_refuses_unpicklable_sinks(tmp_path: Path) -> None:
     with pytest.raises(ConfigError, match="picklable"):
         Publisher([lambda: McapSink(tmp_path)], process=True)
+
+
+_LOOP = """
+import functools, sys, time
+from piezo_hil.telemetry.mcap_sink import McapSink
+from piezo_hil.telemetry.publisher import Publisher
+pub = Publisher([functools.partial(McapSink, path=sys.argv[1])], process=True)
+rec = pub.begin_run("orphan", theta_names=("b",))
+i = 0
+while True:
+    rec.sample(i * 2e-5, float(i), 0.0, None, 0.0, 0.0, (), (1.0,), 0)
+    if i == 20_000:
+        print("running", flush=True)
+    if i % 1000 == 999:
+        time.sleep(0.002)
+    i += 1
+"""
+
+
+def test_host_finishes_the_file_when_the_loop_process_is_killed(tmp_path: Path) -> None:
+    import subprocess
+    import sys
+
+    root = Path(__file__).resolve().parents[2]
+    script = tmp_path / "loop.py"
+    script.write_text(_LOOP)
+    out = tmp_path / "orphan.mcap"
+    proc = subprocess.Popen([sys.executable, str(script), str(out)], stdout=subprocess.PIPE, text=True,
+                            env={**os.environ, "PYTHONPATH": str(root)})
+    try:
+        assert proc.stdout is not None and proc.stdout.readline().strip() == "running"
+    finally:
+        proc.kill()
+        proc.wait()
+    deadline = time.monotonic() + 30
+    while time.monotonic() < deadline:  # the host sees the pipe close and finishes
+        run = load_run(out)
+        if run.finished:
+            break
+        time.sleep(0.2)
+    assert run.finished, run.problem
+    assert run.n > 20_000 and np.array_equal(run.index, np.arange(run.n))
+    assert np.array_equal(run.u_v, np.arange(run.n, dtype=float))
+    assert run.summary["samples"] == run.n

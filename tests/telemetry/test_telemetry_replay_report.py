@@ -161,3 +161,14 @@ def test_report_of_an_open_loop_run_has_no_tracking_metrics(tmp_path: Path) -> N
     summary, figs, m = render_report(rec.close().path, tmp_path / "r")
     assert m is None and "No reference" in summary.read_text()
     assert {p.name for p in figs} == {"trajectory.png", "input.png", "loop.png"}
+
+
+def test_replay_cli_saves_an_rrd(tmp_path: Path) -> None:
+    from piezo_hil.telemetry.replay import main
+
+    path, d = _tracking_run(tmp_path)
+    rrd = tmp_path / "cli.rrd"
+    assert main([path, "--save", str(rrd), "--max-rate-hz", "50000"]) == 0
+    assert np.array_equal(_scalars(rrd, "/control/u_v"), d["u"])
+    with pytest.raises(SystemExit):
+        main([path])  # no destination
