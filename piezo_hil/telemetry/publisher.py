@@ -292,6 +292,7 @@ class Recorder:
         self._rows: list[tuple[float, ...]] = []
         self._next_index = 0
         self._t_next_box = [-math.inf]  # when the next time-based handoff is due (run time, s)
+        self.sample = self._make_sample()  # type: ignore[method-assign]
         self._t_last = 0.0
         self._events = 0
         self._closed = False
@@ -319,17 +320,16 @@ class Recorder:
         theta: Sequence[float] = (),
         flags: int = 0,
     ) -> None:
-        """Record one tick. The first call checks the shapes and installs the fast path."""
-        self._check_first(terms, theta)
-        fast = self._make_fast(isinstance(terms, Mapping), isinstance(theta, np.ndarray))
-        self.sample = fast  # type: ignore[method-assign]
+        """Record one tick (µm, V, s). Replaced per instance by the fast path of :meth:`_make_sample`."""
         self.sample(t_s, u_v, y_um, y_true_um, yd_um, yd_dot_um_s, terms, theta, flags)
 
-    def _make_fast(self, mapping_terms: bool, array_theta: bool) -> Any:
+    def _make_sample(self) -> Any:
         """The per-tick path: one tuple appended to a list; everything it needs is a local.
 
-        The variant is chosen from the first sample: ``terms`` a mapping or a sequence, ``theta``
-        a numpy array (copied with ``tolist()``, which also gives plain floats) or a sequence.
+        It is made once per run, so a procedure may keep ``sample = rec.sample`` before the first
+        call. The first call checks ``terms`` and ``theta`` against the names and notes their
+        kinds (a mapping's values are taken; a numpy ``theta`` is copied with ``tolist()``, which
+        also gives plain floats); after :meth:`close` every call raises.
         """
         rows = self._rows
         append = rows.append
@@ -337,41 +337,34 @@ class Recorder:
         t_next = self._t_next_box
         handoff = self._handoff
         nan = _NAN
+        state = 0  # 0: first call not seen, 1: recording, 2: closed
+        mapping = array = False
 
-        def sample_mt(t_s: float, u_v: float, y_um: float, y_true_um: float | None, yd_um: float,
-                      yd_dot_um_s: float, terms: Any = (), theta: Any = (), flags: int = 0) -> None:
+        def first(terms: Any, theta: Any) -> None:
+            nonlocal state, mapping, array
+            if self._closed:
+                state = 2
+            if state == 2:
+                raise LifecycleError(f"run {self.info.name!r} is closed; begin a new run to record more")
+            self._check_first(terms, theta)
+            mapping, array = isinstance(terms, Mapping), isinstance(theta, np.ndarray)
+            state = 1
+
+        def sample(t_s: float, u_v: float, y_um: float, y_true_um: float | None, yd_um: float,
+                   yd_dot_um_s: float, terms: Any = (), theta: Any = (), flags: int = 0) -> None:
+            if state != 1:
+                first(terms, theta)
             append((t_s, u_v, y_um, nan if y_true_um is None else y_true_um, yd_um, yd_dot_um_s, flags,
-                    *terms.values(), *theta))
+                    *(terms.values() if mapping else terms), *(theta.tolist() if array else theta)))
             if len(rows) >= limit or t_s >= t_next[0]:
                 handoff(t_s)
 
-        def sample_ma(t_s: float, u_v: float, y_um: float, y_true_um: float | None, yd_um: float,
-                      yd_dot_um_s: float, terms: Any = (), theta: Any = (), flags: int = 0) -> None:
-            append((t_s, u_v, y_um, nan if y_true_um is None else y_true_um, yd_um, yd_dot_um_s, flags,
-                    *terms.values(), *theta.tolist()))
-            if len(rows) >= limit or t_s >= t_next[0]:
-                handoff(t_s)
+        def close() -> None:
+            nonlocal state
+            state = 2
 
-        def sample_st(t_s: float, u_v: float, y_um: float, y_true_um: float | None, yd_um: float,
-                      yd_dot_um_s: float, terms: Any = (), theta: Any = (), flags: int = 0) -> None:
-            append((t_s, u_v, y_um, nan if y_true_um is None else y_true_um, yd_um, yd_dot_um_s, flags,
-                    *terms, *theta))
-            if len(rows) >= limit or t_s >= t_next[0]:
-                handoff(t_s)
-
-        def sample_sa(t_s: float, u_v: float, y_um: float, y_true_um: float | None, yd_um: float,
-                      yd_dot_um_s: float, terms: Any = (), theta: Any = (), flags: int = 0) -> None:
-            append((t_s, u_v, y_um, nan if y_true_um is None else y_true_um, yd_um, yd_dot_um_s, flags,
-                    *terms, *theta.tolist()))
-            if len(rows) >= limit or t_s >= t_next[0]:
-                handoff(t_s)
-
-        if mapping_terms:
-            return sample_ma if array_theta else sample_mt
-        return sample_sa if array_theta else sample_st
-
-    def _sample_closed(self, *args: Any, **kwargs: Any) -> None:
-        raise LifecycleError(f"run {self.info.name!r} is closed; begin a new run to record more")
+        self._close_sample = close
+        return sample
 
     def _check_first(self, terms: Any, theta: Any) -> None:
         if self._closed:
@@ -486,7 +479,7 @@ class Recorder:
             raise LifecycleError(f"run {self.info.name!r} is already closed")
         self._handoff(None)
         self._closed = True
-        self.sample = self._sample_closed  # type: ignore[method-assign]
+        self._close_sample()
         return self._finish(self._next_index, self._events, time.monotonic() - self._t0_wall, timeout_s)
 
     def __enter__(self) -> Recorder:

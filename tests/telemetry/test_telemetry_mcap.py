@@ -280,6 +280,20 @@ def test_rerun_independent_mcap_reader_decodes_every_sample(tmp_path: Path) -> N
     assert np.array_equal(cat["theta_3"], d["theta"][:, 2]) and np.array_equal(cat["term_u_s1"], d["terms"][:, 1])
 
 
+def test_sample_captured_before_the_first_call(tmp_path: Path) -> None:
+    """Procedures keep ``sample = rec.sample`` before their loop: that must record, then refuse."""
+    rec = Publisher([functools.partial(McapSink, tmp_path)]).begin_run("cap", theta_names=("a",))
+    sample = rec.sample
+    for i in range(5000):
+        sample(i * 1e-4, float(i), 0.0, None, 0.0, 0.0, (), np.array([2.0 * i]), 0)
+    assert rec.sample is sample
+    s = rec.close()
+    run = load_run(s.path)
+    assert np.array_equal(run.u_v, np.arange(5000.0)) and np.array_equal(run.theta["a"], 2.0 * np.arange(5000))
+    with pytest.raises(LifecycleError, match="closed"):
+        sample(1.0, 0.0, 0.0, None, 0.0, 0.0, (), np.array([0.0]), 0)
+
+
 def test_terms_as_any_mapping_or_sequence(tmp_path: Path) -> None:
     from collections import OrderedDict
     from types import MappingProxyType
