@@ -26,7 +26,7 @@ from mcap.writer import CompressionType, Writer
 
 from piezo_hil.errors import ConfigError
 from piezo_hil.telemetry.publisher import Event, RunInfo, RunSummary, SampleBlock
-from piezo_hil.telemetry.schema import CORE_FIELDS, LAYOUT_VERSION, SAMPLES_SCHEMA_NAME, SampleLayout
+from piezo_hil.telemetry.schema import CORE_FIELDS, LAYOUT_VERSION, SAMPLES_SCHEMA_NAME, RunClock, SampleLayout
 
 SAMPLES_TOPIC = "/samples"
 DECIMATED_TOPIC = "/samples/decimated"
@@ -127,7 +127,7 @@ class McapSink:
         self._stride = 0  # decimation stride of the JSON channel (0: not known yet)
         self._last_flush = 0.0
         self._t_last_s = 0.0
-        self._dec_pending: SampleBlock | None = None
+        self._dec_pending: tuple[SampleBlock, np.ndarray] | None = None
 
     @property
     def path(self) -> str | None:
@@ -140,6 +140,7 @@ class McapSink:
         self._info = info
         self._layout = info.layout
         self._t0_ns = info.started_unix_ns
+        self._clock = RunClock(1.0 / info.sample_rate_hz if info.sample_rate_hz else 0.0)
         if self._explicit is not None:
             path = self._explicit
         else:
@@ -200,12 +201,17 @@ class McapSink:
         w = self._w
         assert w is not None
         rows = block.rows
-        t_ns = self._time_ns(float(rows[0, 0]))
+        if self._clock.dt_s == 0.0 and block.n > 1:
+            d = np.diff(rows[:, 0])
+            d = d[d > 0]
+            self._clock.dt_s = float(np.median(d)) if d.size else 0.0
+        run_t = self._clock.map(rows[:, 0])  # log times never go back, even if t_s restarts
+        t_ns = self._time_ns(float(run_t[0]))
         w.add_message(self._ch_samples, t_ns, self._layout.encode_block(block.first_index, rows), t_ns, self._seq)
         self._seq += 1
         self._t_last_s = float(rows[-1, 0])
         if self._ch_dec is not None:
-            self._write_decimated(block)
+            self._write_decimated(block, run_t)
         self._maybe_flush()
 
     def _json_template(self) -> str:
@@ -217,14 +223,15 @@ class McapSink:
         tpl = '{"timestamp":{"sec":%d,"nsec":%d},"index":%d,' + core + ',"e_um":%r,'
         return tpl + '"terms":{' + terms + '},"theta":{' + theta + "}}"
 
-    def _write_decimated(self, block: SampleBlock) -> None:
+    def _write_decimated(self, block: SampleBlock, run_t: np.ndarray) -> None:
         if self._stride == 0:  # the rate is not known: learn it from the first two samples
             first = self._dec_pending
-            if first is not None and first.first_index + first.n == block.first_index:
-                block = SampleBlock(first.first_index, np.concatenate([first.rows, block.rows]))
+            if first is not None and first[0].first_index + first[0].n == block.first_index:
+                block = SampleBlock(first[0].first_index, np.concatenate([first[0].rows, block.rows]))
+                run_t = np.concatenate([first[1], run_t])
             self._dec_pending = None
             if block.n < 2:
-                self._dec_pending = block
+                self._dec_pending = (block, run_t)
                 return
             dt = (block.rows[1, 0] - block.rows[0, 0])
             self._stride = max(1, int(round(1.0 / (dt * self._json_rate_hz)))) if dt > 0 else 1
@@ -240,7 +247,7 @@ class McapSink:
         w = self._w
         assert w is not None and self._ch_dec is not None
         tpl = self._tpl
-        t_ns = self._t0_ns + np.maximum(0, np.round(sub[:, 0] * 1e9)).astype(np.int64)
+        t_ns = self._t0_ns + np.maximum(0, np.round(run_t[start::s] * 1e9)).astype(np.int64)
         finite = np.isfinite(sub).all(axis=1)
         e = sub[:, 2] - sub[:, 4]
         vals = sub.tolist()
@@ -274,7 +281,7 @@ class McapSink:
 
     def write_event(self, event: Event) -> None:
         assert self._w is not None
-        t_ns = self._time_ns(event.t_s)
+        t_ns = self._time_ns(self._clock.at(event.t_s))
         msg = {
             "timestamp": {"sec": t_ns // 1_000_000_000, "nsec": t_ns % 1_000_000_000},
             "t_s": event.t_s,

@@ -24,7 +24,7 @@ from mcap.stream_reader import StreamReader
 from piezo_hil.errors import DataError
 from piezo_hil.telemetry.mcap_sink import DECIMATED_TOPIC, EVENTS_TOPIC, SAMPLES_TOPIC
 from piezo_hil.telemetry.publisher import Event, RunInfo, RunSummary, SampleBlock
-from piezo_hil.telemetry.schema import FLOAT_CORE, LAYOUT_VERSION, SampleLayout
+from piezo_hil.telemetry.schema import FLOAT_CORE, LAYOUT_VERSION, SampleLayout, run_time
 
 #: What a cut-off file can raise while being read record by record.
 _READ_ERRORS = (McapError, struct.error, EOFError, ValueError, zlib.error, RuntimeError, KeyError)
@@ -45,6 +45,7 @@ class RunData:
     attachments: dict[str, bytes]
     decimated_count: int = 0
     losses: list[tuple[int, int]] = field(default_factory=list)
+    event_log_ns: list[int] = field(default_factory=list)  # MCAP log time of each event
 
     # -- convenient views ----------------------------------------------------------------------
     def __getattr__(self, name: str) -> np.ndarray:
@@ -56,6 +57,12 @@ class RunData:
     @property
     def n(self) -> int:
         return int(self.index.shape[0])
+
+    @property
+    def run_time_s(self) -> np.ndarray:
+        """Run time that never goes back (a phase restarting ``t_s`` at 0 follows the previous one)."""
+        rate = self.run.get("sample_rate_hz", "")
+        return run_time(self.columns["t_s"], 1.0 / float(rate) if rate else None)
 
     @property
     def e_um(self) -> np.ndarray:
@@ -204,6 +211,7 @@ def _assemble(
     layout: SampleLayout | None = None
     blocks: list[tuple[int, dict[str, np.ndarray]]] = []
     events: list[Event] = []
+    event_ns: list[int] = []
     decimated = 0
     for ch, msg in messages:
         if ch.topic == SAMPLES_TOPIC:
@@ -217,6 +225,7 @@ def _assemble(
         elif ch.topic == EVENTS_TOPIC:
             d = json.loads(msg.data)
             events.append(Event(t_s=float(d["t_s"]), kind=d["kind"], message=d["message"], fields=d.get("fields", {})))
+            event_ns.append(int(msg.log_time))
         elif ch.topic == DECIMATED_TOPIC:
             decimated += 1
     if layout is None:
@@ -242,7 +251,8 @@ def _assemble(
     end = int(index[-1]) + 1 if index.size else 0
     if total is not None and int(total) > end:  # lost at the very end: no later sample shows the gap
         losses.append((end, int(total) - end))
-    return RunData(path, finished, problem, layout, index, columns, events, metadata, attachments, decimated, losses)
+    return RunData(path, finished, problem, layout, index, columns, events, metadata, attachments, decimated, losses,
+                   event_ns)
 
 
 def replay_to_rerun(
@@ -262,20 +272,24 @@ def replay_to_rerun(
     sink = RerunSink(save=save, connect_url=connect_url, spawn=spawn, **rerun_options)
     sink.open_run(info)
     rows = run.rows()
-    # events interleaved with the blocks in time order
-    evs = sorted(run.events, key=lambda e: e.t_s)
+    # events interleaved with the blocks in run-time order (the MCAP log times never go back)
+    t0 = info.started_unix_ns
+    ev_t = [(ns - t0) / 1e9 for ns in run.event_log_ns]
+    order = sorted(range(len(run.events)), key=lambda q: ev_t[q])
+    evs = [run.events[q] for q in order]
+    ev_t = [ev_t[q] for q in order]
     k = 0
-    t = run.columns["t_s"]
+    t = run.run_time_s
     for i in range(0, run.n, block_size):
         j = min(run.n, i + block_size)
-        while k < len(evs) and evs[k].t_s <= t[j - 1]:
+        while k < len(evs) and ev_t[k] <= t[j - 1] + 1e-9:
             sink.write_event(evs[k])
             k += 1
         sink.write_block(SampleBlock(int(run.index[i]), rows[i:j]))
     for ev in evs[k:]:
         sink.write_event(ev)
     if not run.finished:
-        sink.write_event(Event(float(t[-1]) if run.n else 0.0, "telemetry.unfinished", run.problem or "unfinished"))
+        sink.write_event(Event(float(run.t_s[-1]) if run.n else 0.0, "telemetry.unfinished", run.problem or "unfinished"))
     s = run.summary or {}
     summary = RunSummary(
         name=run.name,

@@ -123,7 +123,8 @@ def render_report(
     if run.n == 0:
         raise DataError(f"{run.path}: the run holds no samples, nothing to report")
     period = period_s if period_s is not None else find_period_s(run.config)
-    t, u, y, yd = run.t_s, run.u_v, run.y_um, run.yd_um
+    t = run.run_time_s  # phases that restart t_s at 0 are drawn one after the other
+    u, y, yd = run.u_v, run.y_um, run.yd_um
     e = run.e_um
     has_ref = bool(np.isfinite(yd).any())
     figs: list[Path] = []
@@ -198,7 +199,8 @@ def _markdown(run: RunData, m: Metrics | None, figs: list[Path], out: Path) -> s
     s = run.summary
     lines = [f"# Run `{run.name}`", ""]
     rate = r.get("sample_rate_hz") or "?"
-    dur = float(run.t_s[-1] - run.t_s[0]) if run.n else 0.0
+    rt = run.run_time_s
+    dur = float(rt[-1] - rt[0]) if run.n else 0.0
     lines += [
         f"- run id: `{r.get('run_id', '?')}`; software: piezo-hil {r.get('software_version', '?')}",
         f"- bridge: {json.dumps(run.bridge_info) if run.bridge_info else 'not recorded'}",

@@ -25,7 +25,7 @@ import rerun.blueprint as rrb
 
 from piezo_hil.errors import ConfigError
 from piezo_hil.telemetry.publisher import Event, RunInfo, RunSummary, SampleBlock
-from piezo_hil.telemetry.schema import SampleLayout
+from piezo_hil.telemetry.schema import RunClock, SampleLayout
 
 APP_ID = "piezo-hil"
 TIMELINE = "time"
@@ -113,6 +113,7 @@ class RerunSink:
     def open_run(self, info: RunInfo) -> None:
         self._info = info
         self._layout: SampleLayout = info.layout
+        self._clock = RunClock(1.0 / info.sample_rate_hz if info.sample_rate_hz else 0.0)
         rec = rr.RecordingStream(APP_ID, recording_id=info.run_id)
         bp = blueprint()
         if self._save is not None:
@@ -174,12 +175,14 @@ class RerunSink:
                 self._pending = blocks  # wait for a second sample to know the rate
                 return
             self._set_strides(1.0 / dt)
+            self._clock.dt_s = self._clock.dt_s or dt
         rec = self._rec
+        run_t = self._clock.map(rows[:, 0])  # the timeline never goes back, even if t_s restarts
         assert rec is not None
         keep = index % self._stride == 0
         sub = rows[keep]
         if len(sub):
-            times = [rr.TimeColumn(TIMELINE, duration=sub[:, 0])]
+            times = [rr.TimeColumn(TIMELINE, duration=run_t[keep])]
 
             def scalars(path: str, col: np.ndarray) -> None:
                 rec.send_columns(path, indexes=times, columns=rr.Scalars.columns(scalars=col))
@@ -197,15 +200,16 @@ class RerunSink:
             base += len(self._layout.term_fields)
             for k, f in enumerate(self._layout.theta_fields):
                 scalars(f"/theta/{f}", sub[:, base + k])
-        lp = rows[index % self._loop_stride == 0]
+        lkeep = index % self._loop_stride == 0
+        lp = rows[lkeep]
         if len(lp):
             pts = np.column_stack([lp[:, 1], -lp[:, 2]])
             rec.send_columns(
                 "/loop",
-                indexes=[rr.TimeColumn(TIMELINE, duration=lp[:, 0])],
+                indexes=[rr.TimeColumn(TIMELINE, duration=run_t[lkeep])],
                 columns=rr.Points2D.columns(positions=pts, radii=np.full(len(lp), 0.02, dtype=np.float32)),
             )
-        self._t_last = float(rows[-1, 0])
+        self._t_last = float(run_t[-1])
 
     def _text(self, t_s: float, text: str, level: str) -> None:
         rec = self._rec
@@ -216,7 +220,7 @@ class RerunSink:
     def write_event(self, event: Event) -> None:
         self._send()  # samples before the event are out first
         extra = f" {json.dumps(dict(event.fields), default=str)}" if event.fields else ""
-        self._text(event.t_s, f"[{event.kind}] {event.message}{extra}", _level(event.kind))
+        self._text(self._clock.at(event.t_s), f"[{event.kind}] {event.message}{extra}", _level(event.kind))
 
     def write_loss(self, first_index: int, count: int, reason: str) -> None:
         self._send()

@@ -143,3 +143,44 @@ class SampleLayout:
         flags = np.frombuffer(buf, dtype=np.uint32, count=n + 1, offset=12 + nf * 8 * (n + 1))
         cols["flags"] = flags[1:]
         return int(first_index), cols
+
+
+class RunClock:
+    """Run time that never goes back: a procedure may restart ``t_s`` at 0 between phases.
+
+    Each sample whose ``t_s`` is below the previous one starts a new phase, placed one sample
+    period ``dt_s`` after the previous sample. Recorded ``t_s`` stays as given; this time is for
+    timelines (MCAP log times, Rerun's ``time``, report axes).
+    """
+
+    def __init__(self, dt_s: float = 0.0) -> None:
+        self.dt_s = dt_s
+        self.offset_s = 0.0
+        self._last_raw: float | None = None
+
+    def map(self, t_s: np.ndarray) -> np.ndarray:
+        """Run times of consecutive samples (advances the clock)."""
+        t = np.asarray(t_s, dtype=np.float64)
+        if t.size == 0:
+            return t.copy()
+        first_prev = t[0] if self._last_raw is None else self._last_raw
+        prev = np.concatenate(([first_prev], t[:-1]))
+        shifts = np.where(t < prev, prev + self.dt_s - t, 0.0)
+        out = t + self.offset_s + np.cumsum(shifts)
+        self.offset_s += float(shifts.sum())
+        self._last_raw = float(t[-1])
+        return out
+
+    def at(self, t_s: float) -> float:
+        """Run time of an event stamped ``t_s`` (current phase; does not advance the clock)."""
+        return t_s + self.offset_s
+
+
+def run_time(t_s: np.ndarray, dt_s: float | None = None) -> np.ndarray:
+    """:class:`RunClock` over a whole run; ``dt_s`` defaults to the median positive step."""
+    t = np.asarray(t_s, dtype=np.float64)
+    if dt_s is None:
+        d = np.diff(t)
+        d = d[d > 0]
+        dt_s = float(np.median(d)) if d.size else 0.0
+    return RunClock(dt_s).map(t)

@@ -172,3 +172,34 @@ def test_replay_cli_saves_an_rrd(tmp_path: Path) -> None:
     assert np.array_equal(_scalars(rrd, "/control/u_v"), d["u"])
     with pytest.raises(SystemExit):
         main([path])  # no destination
+
+
+def test_a_phase_restarting_t_at_zero_follows_the_previous_one(tmp_path: Path) -> None:
+    """Initialisation (open loop, t 0..1 s) then tracking with t from 0 again, in one run."""
+    from mcap.reader import make_reader
+
+    from piezo_hil.telemetry.rerun_sink import RerunSink
+
+    fs = 10_000.0
+    rrd = tmp_path / "phases.rrd"
+    pub = Publisher([functools.partial(McapSink, tmp_path), functools.partial(RerunSink, save=rrd, max_rate_hz=fs)])
+    rec = pub.begin_run("phases", sample_rate_hz=fs)
+    t_init = np.arange(10_000) / fs
+    rec.block(t_init, np.full(10_000, 1.0), np.full(10_000, 2.0))
+    rec.event("phase", "tracking")
+    for k in range(5000):
+        rec.sample(k / fs, 3.0, 4.0, None, 4.0, 0.0)
+    rec.event("phase", "tracking done")
+    s = rec.close()
+    run = load_run(s.path)
+    assert np.array_equal(run.t_s[:10_000], t_init) and np.array_equal(run.t_s[10_000:], np.arange(5000) / fs)
+    rt = run.run_time_s
+    assert np.allclose(rt, np.arange(15_000) / fs)  # one clock: tracking starts one sample after init
+    with open(s.path, "rb") as f:
+        log = [m.log_time for _, ch, m in make_reader(f).iter_messages(log_time_order=False) if ch.topic == "/samples"]
+    assert log == sorted(log)
+    ev = dict(zip([e.message for e in run.events], run.event_log_ns))
+    t0 = int(run.run["started_unix_ns"])
+    assert (ev["tracking"] - t0) / 1e9 == pytest.approx(0.9999) and (ev["tracking done"] - t0) / 1e9 == pytest.approx(1.4999)
+    u = _scalars(rrd, "/control/u_v")  # Rerun's timeline is the run time too: init then tracking
+    assert np.array_equal(u, np.concatenate([np.full(10_000, 1.0), np.full(5000, 3.0)]))
