@@ -87,7 +87,7 @@ rec = pub.begin_run("orphan", theta_names=("b",))
 i = 0
 while True:
     rec.sample(i * 2e-5, float(i), 0.0, None, 0.0, 0.0, (), (1.0,), 0)
-    if i == 20_000:
+    if i == 40_000:
         print("running", flush=True)
     if i % 1000 == 999:
         time.sleep(0.002)
@@ -117,6 +117,7 @@ def test_host_finishes_the_file_when_the_loop_process_is_killed(tmp_path: Path) 
             break
         time.sleep(0.2)
     assert run.finished, run.problem
+    # what reached the host before the kill (the last batches may still have been in the loop's process)
     assert run.n > 20_000 and np.array_equal(run.index, np.arange(run.n))
     assert np.array_equal(run.u_v, np.arange(run.n, dtype=float))
     assert run.summary["samples"] == run.n
