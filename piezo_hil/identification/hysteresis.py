@@ -163,6 +163,34 @@ def load_loop_csv(path: str | Path, t_col: str = "t_s", u_col: str = "u_v", y_co
                       source=str(p))
 
 
+def load_loop_mcap(path: str | Path, phases: Sequence[str] = ("loop start", "major loop")) -> OuterLoop:
+    """Read an outer loop from an MCAP recording of this project (a run of `procedures.identify`).
+
+    The samples between the first of the named phase events and the next other
+    phase event are taken; without such events, the whole recording.
+    """
+    from piezo_hil.telemetry.replay import load_run   # the telemetry part reads its own files
+
+    p = Path(path)
+    if not p.exists():
+        raise DataError(f"loop file {p} does not exist")
+    run = load_run(p)
+    for col in ("t_s", "u_v", "y_um"):
+        if col not in run.columns:
+            raise DataError(f"{p}: recording has no column {col!r}")
+    t, u, y = run.columns["t_s"], run.columns["u_v"], run.columns["y_um"]
+    marks = [(float(e.t_s), e.message) for e in run.events if e.kind == "phase"]
+    inside = [i for i, (_, msg) in enumerate(marks) if msg in phases]
+    if inside:
+        t0 = marks[inside[0]][0]
+        later = [tm for tm, msg in marks[inside[-1] + 1:] if msg not in phases]
+        t1 = later[0] if later else math.inf
+        sel = (t >= t0 - 1e-12) & (t < t1 - 1e-12)
+        t, u, y = t[sel], u[sel], y[sel]
+    note = "" if run.finished else f" (incomplete recording: {run.problem})"
+    return outer_loop(t, u, y, source=f"{p}{note}")
+
+
 def synthetic_loop(params: DahlParams, u_top_v: float, n: int = 4000, noise_um: float = 0.0,
                    seed: int = 0, rate_v_per_s: float = 0.1) -> OuterLoop:
     """The outer loop the model itself predicts for a u0 → u_top → u0 triangle, with y noise (µm rms)."""

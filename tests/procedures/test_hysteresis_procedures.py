@@ -139,3 +139,21 @@ def test_proc_refuses_bad_configs_and_ranges() -> None:
     with OpenLoopSession(bridge, u_min_v=-2.0, u_max_v=10.0) as s:
         with pytest.raises(TrajectoryError, match="leaves the allowed range"):
             s.play(np.array([0.0, 11.0]), "too high")
+
+
+def test_proc_identify_records_to_mcap_and_the_loop_reads_back(tmp_path: Any) -> None:
+    import functools
+
+    from piezo_hil.identification.hysteresis import fit_varpro, load_loop_mcap
+    from piezo_hil.telemetry.mcap_sink import McapSink
+    from piezo_hil.telemetry.publisher import Publisher
+
+    pub = Publisher([functools.partial(McapSink, tmp_path)])
+    rec = pub.begin_run("identify", sample_rate_hz=1000)
+    res = identify(open_bridge("twin://?seed=4"), FAST_ID, rec=rec)
+    summary = rec.close()
+    assert summary.lost == 0 and summary.path is not None
+    loop = load_loop_mcap(summary.path)
+    assert loop.u_v.size == res.loop.u_v.size
+    np.testing.assert_array_equal(loop.y_um, res.loop.y_um)
+    assert fit_varpro(loop).params == res.fit.params
