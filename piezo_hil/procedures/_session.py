@@ -25,6 +25,22 @@ from ._recorder import recorder
 Progress = Callable[[str, float], None]   # (phase, fraction done 0..1)
 
 
+def text_progress(stream: Any = None, width: int = 30) -> Progress:
+    """A progress bar on a terminal (stderr by default), for runs on a bench that take minutes."""
+    import sys
+
+    out = sys.stderr if stream is None else stream
+
+    def show(phase: str, fraction: float) -> None:
+        n = int(round(width * fraction))
+        out.write(f"\r{phase[:32]:32s} [{'#' * n}{'.' * (width - n)}] {100 * fraction:5.1f} %")
+        if fraction >= 1.0:
+            out.write("\n")
+        out.flush()
+
+    return show
+
+
 @dataclass
 class Played:
     """What one waveform produced: time from the session's start (s), input (V), output (µm)."""

@@ -157,3 +157,13 @@ def test_proc_identify_records_to_mcap_and_the_loop_reads_back(tmp_path: Any) ->
     assert loop.u_v.size == res.loop.u_v.size
     np.testing.assert_array_equal(loop.y_um, res.loop.y_um)
     assert fit_varpro(loop).params == res.fit.params
+
+
+def test_proc_text_progress_draws_a_bar_per_phase() -> None:
+    import io
+
+    from piezo_hil.procedures._session import text_progress
+    buf = io.StringIO()
+    initialise(open_bridge("twin://?seed=2"), InitConfig(rate_v_per_s=4.0, hold_s=0.5), progress=text_progress(buf))
+    text = buf.getvalue()
+    assert "full-loop initialisation" in text and "100.0 %" in text and text.endswith("\n")
