@@ -1,0 +1,297 @@
+#!/usr/bin/env python3
+"""Telemetry cost and throughput, measured side by side in one process.
+
+1. Loop overhead: a realistic control tick (reference, plant, ARC-like controller with four
+   parameter estimates, about 10-20 µs of Python) run with recording off, with the
+   NullRecorder, with the MCAP sink, the Rerun sink (saving an .rrd) and both. Repetitions
+   are interleaved (off, mcap, rerun, both, off, ...) so that machine load hits all alike.
+2. Sustained rate: the same loop paced at 50 kHz wall clock for a few seconds, both sinks on,
+   15 fields per sample: samples produced, lost, and the late-tick fraction.
+3. Sink capacity: how many samples/s each sink's worker can write (blocks fed directly).
+
+Usage: PYTHONPATH=. python scripts/bench_telemetry.py [--ticks 100000] [--reps 3] [--paced-s 5]
+Timings depend on the machine and its load; they are printed, never asserted.
+"""
+
+from __future__ import annotations
+
+import argparse
+import functools
+import math
+import os
+import random
+import statistics
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+os.environ.setdefault("CI", "1")  # no Rerun analytics
+
+import numpy as np  # noqa: E402
+
+from piezo_hil.telemetry.mcap_sink import McapSink  # noqa: E402
+from piezo_hil.telemetry.publisher import NullRecorder, Publisher, RunInfo, SampleBlock  # noqa: E402
+from piezo_hil.telemetry.rerun_sink import RerunSink  # noqa: E402
+from piezo_hil.telemetry.schema import SampleLayout  # noqa: E402
+
+FS = 50_000.0
+DT = 1.0 / FS
+TERMS = ("u_a", "u_s1", "u_s2", "s")
+THETA = ("theta_1", "theta_2", "theta_3", "theta_4")
+
+
+class Loop:
+    """A first-order stage (τ = 152 µs, gain 1.2 µm/V) under an ARC-like law with 4 projected estimates."""
+
+    TAU_S, GAIN = 152e-6, 1.2
+
+    def __init__(self, inner: int) -> None:
+        self.inner = inner  # repeats of the controller arithmetic, to reach a realistic tick cost
+        self.y = 0.0
+        self.th = [self.TAU_S / self.GAIN, 1.0 / self.GAIN, 0.0, 0.0]
+        self.terms = dict.fromkeys(TERMS, 0.0)
+        self.alpha = 1.0 - math.exp(-DT / self.TAU_S)
+        self.noise = np.random.default_rng(0).normal(0.0, 0.003, 1 << 16).tolist()  # sensor noise, µm
+
+    def tick(self, i: int) -> tuple[float, float, float, float, float]:
+        t = i * DT
+        w = 2 * math.pi * 100.0
+        yd = 1.2 * (1 - math.cos(w * t))
+        yd_dot = 1.2 * w * math.sin(w * t)
+        y = self.y + self.noise[i & 0xFFFF]
+        th = self.th
+        u = u_a = u_s1 = u_s2 = s = 0.0
+        for _ in range(self.inner):
+            s = y - yd  # s = e for a first-order plant
+            phi = (yd_dot, yd, 1.0, math.tanh(y))
+            u_a = th[0] * phi[0] + th[1] * phi[1] + th[2] + th[3] * phi[3]
+            u_s1 = -0.5 * s
+            u_s2 = -0.01 * math.tanh(s / 0.01)
+            u = u_a + u_s1 + u_s2
+            for k in range(4):  # θ̂ update with projection onto [-10, 10]
+                v = th[k] - 1e-3 * phi[k] * s * DT
+                th[k] = -10.0 if v < -10.0 else (10.0 if v > 10.0 else v)
+        terms = self.terms
+        terms["u_a"], terms["u_s1"], terms["u_s2"], terms["s"] = u_a, u_s1, u_s2, s
+        self.y += self.alpha * (self.GAIN * u - self.y)  # exact discretisation of τ ẏ = g u − y
+        return t, u, y, yd, yd_dot
+
+
+_CPU: list[float] = []  # CPU time of the loop's own thread in the last run_loop, s
+
+
+def run_loop(loop: Loop, n: int, rec: Any, paced: bool = False) -> tuple[float, int]:
+    """(seconds of loop time, late ticks). rec=None: recording off."""
+    late = 0
+    c0 = time.thread_time()
+    t0 = time.perf_counter()
+    if rec is None:
+        for i in range(n):
+            loop.tick(i)
+            if paced:
+                late += _pace(t0, i)
+    else:
+        sample = rec.sample
+        terms, th = loop.terms, loop.th
+        for i in range(n):
+            t, u, y, yd, ydd = loop.tick(i)
+            rec.sample(t, u, y, y, yd, ydd, terms, th, 0)
+            if paced:
+                late += _pace(t0, i)
+        del sample
+    dt = time.perf_counter() - t0
+    _CPU[:] = [time.thread_time() - c0]
+    return dt, late
+
+
+def _pace(t0: float, i: int) -> int:
+    target = t0 + (i + 1) * DT
+    now = time.perf_counter()
+    if now > target:
+        return 1
+    while time.perf_counter() < target:
+        pass
+    return 0
+
+
+def _proc_cpu(pid: int) -> float:
+    """User + system CPU seconds of a process (Linux /proc)."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    except (OSError, IndexError, ValueError):
+        return float("nan")
+
+
+def calibrate(target_us: float) -> int:
+    for inner in range(1, 40):
+        loop = Loop(inner)
+        dt, _ = run_loop(loop, 5000, None)
+        if dt / 5000 * 1e6 >= target_us:
+            return inner
+    return 40
+
+
+def make_publisher(kind: str, tmp: Path) -> Any:
+    """``mcap``, ``rerun``, ``both``: sinks in threads; ``mcap/p``, ``both/p``: in a host process."""
+    mcap = functools.partial(McapSink, tmp)
+    rrd = functools.partial(RerunSink, save=tmp / "bench.rrd")
+    base, _, proc = kind.partition("/")
+    sinks = {"mcap": [mcap], "rerun": [rrd], "both": [mcap, rrd]}[base]
+    return Publisher(sinks, process=proc == "p")
+
+
+def begin(pub: Publisher) -> Any:
+    return pub.begin_run("bench", term_names=TERMS, theta_names=THETA, sample_rate_hz=FS)
+
+
+def overhead(ticks: int, reps: int, inner: int, tmp: Path) -> None:
+    modes = ["off", "null", "mcap", "rerun", "both", "mcap/p", "both/p"]
+    res: dict[str, list[float]] = {m: [] for m in modes}
+    cpu: dict[str, list[float]] = {m: [] for m in modes}
+    lost: dict[str, int] = {m: 0 for m in modes}
+    pubs = {m: make_publisher(m, tmp) for m in modes if m not in ("off", "null")}
+    order_rng = random.Random(1)
+    paired: dict[str, list[float]] = {m: [] for m in modes}
+    pcpu: dict[str, list[float]] = {m: [] for m in modes}  # CPU of the loop's process, run + close
+    hcpu: dict[str, list[float]] = {m: [] for m in modes}  # CPU of the sink-host process
+    for _ in range(reps):
+        order = modes[:]
+        order_rng.shuffle(order)  # no mode always runs right after another
+        for m in order:
+            loop = Loop(inner)
+            host = pubs[m]._host if m in pubs else None
+            p0, h0 = time.process_time(), _proc_cpu(host.proc.pid) if host else 0.0
+            if m == "off":
+                dt, _ = run_loop(loop, ticks, None)
+            elif m == "null":
+                dt, _ = run_loop(loop, ticks, NullRecorder())
+            else:
+                rec = begin(pubs[m])
+                dt, _ = run_loop(loop, ticks, rec)
+                s = rec.close()
+                lost[m] += s.lost
+            res[m].append(dt / ticks * 1e6)
+            cpu[m].append(_CPU[0] / ticks * 1e6)
+            pcpu[m].append((time.process_time() - p0) / ticks * 1e6)
+            hcpu[m].append(((_proc_cpu(host.proc.pid) if host else 0.0) - h0) / ticks * 1e6)
+        for m in modes:  # this rep's cost relative to this rep's recording-off run
+            paired[m].append(res[m][-1] / res["off"][-1] - 1)
+    for pub in pubs.values():
+        pub.close()
+    base = statistics.median(res["off"])
+    bmin = min(res["off"])
+    cbase = statistics.median(cpu["off"])
+    print(f"\n1. loop overhead ({ticks} ticks x {reps} reps in shuffled order). Wall clock µs/tick: median, best;")
+    print("   'paired': median over reps of (mode / recording off in the same rep) - 1; 'loop CPU': CPU time of")
+    print("   the loop's own thread per tick (median). mcap/rerun/both: sinks in threads; /p: in a host process.")
+    print(f"   {'mode':<8}{'median':>8}{'best':>8}{'overhead':>10}{'paired':>9}{'loop CPU':>10}{'overhead':>10}{'lost':>6}")
+    for m in modes:
+        med, best, c = statistics.median(res[m]), min(res[m]), statistics.median(cpu[m])
+        pr = statistics.median(paired[m]) * 100
+        print(f"   {m:<8}{med:>8.2f}{best:>8.2f}{(best / bmin - 1) * 100:>9.1f}%{pr:>8.1f}%"
+              f"{c:>10.2f}{(c / cbase - 1) * 100:>9.1f}%{lost[m]:>6}")
+    pb = statistics.median(pcpu["off"])
+    print("\n   CPU per tick (µs, median; load-robust): all threads of the loop's process over run + close,")
+    print("   and the sink-host process. With sinks in threads their work shares the loop's interpreter lock.")
+    print(f"   {'mode':<8}{'process':>9}{'overhead':>10}{'host':>8}")
+    for m in modes:
+        pc, hc = statistics.median(pcpu[m]), statistics.median(hcpu[m])
+        print(f"   {m:<8}{pc:>9.2f}{(pc / pb - 1) * 100:>9.1f}%{hc:>8.2f}")
+
+
+def sustained(seconds: float, inner: int, tmp: Path) -> None:
+    n = int(seconds * FS)
+    _, late_off = run_loop(Loop(inner), n, None, paced=True)
+    print(f"\n2. sustained: {n} samples x 15 fields paced at {FS / 1e3:.0f} kHz, MCAP + Rerun"
+          f" (late ticks with recording off: {late_off / n * 100:.2f}%)")
+    for kind in ("both", "both/p"):
+        pub = make_publisher(kind, tmp)
+        rec = begin(pub)
+        dt, late = run_loop(Loop(inner), n, rec, paced=True)
+        t_close = time.perf_counter()
+        s = rec.close()
+        drain = time.perf_counter() - t_close
+        pub.close()
+        size = os.path.getsize(s.path) if s.path else 0
+        print(f"   {kind:<7} {n / dt:,.0f} samples/s over {dt:.2f} s; lost {s.lost_by_sink}; late ticks"
+              f" {late / n * 100:.2f}%; drain at close {drain * 1e3:.0f} ms; MCAP {size / 1e6:.1f} MB ({size / n:.1f} B/sample)")
+
+
+def end_to_end(tmp: Path, n: int = 500_000) -> None:
+    """Samples of 15 fields produced as fast as possible, until every sink has written them."""
+    print(f"\n   end to end: {n} samples x 15 fields recorded as fast as the loop can call rec.sample,")
+    print("   timed until close() returns (every sample written by every sink)")
+    terms = dict.fromkeys(TERMS, 0.5)
+    th = [1.0, 2.0, 3.0, 4.0]
+    for kind in ("mcap", "both", "mcap/p", "both/p"):
+        pub = make_publisher(kind, tmp)
+        rec = begin(pub)
+        t0 = time.perf_counter()
+        for i in range(n):
+            rec.sample(i * DT, 1e-3 * i, 2.0, 3.0, 4.0, 5.0, terms, th, 0)
+        s = rec.close()
+        dt = time.perf_counter() - t0
+        pub.close()
+        print(f"   {kind:<7} {n / dt:>10,.0f} samples/s ({n / dt / FS:.1f}x 50 kHz); lost {s.lost_by_sink}")
+
+
+def capacity(tmp: Path) -> None:
+    lay = SampleLayout(TERMS, THETA)
+    rng = np.random.default_rng(0)
+    n_blocks, bs = 400, 1024
+    rows = rng.normal(size=(bs, lay.width))
+    rows[:, 6] = 0
+    print("\n3. sink capacity (blocks of 1024 samples fed directly to the sink)")
+    for name, sink in (("mcap", McapSink(tmp)), ("rerun", RerunSink(save=tmp / "cap.rrd"))):
+        info = RunInfo("cap", "0" * 32, lay, time.time_ns(), sample_rate_hz=FS)
+        sink.open_run(info)
+        t0 = time.perf_counter()
+        for k in range(n_blocks):
+            r = rows.copy()
+            r[:, 0] = (k * bs + np.arange(bs)) * DT
+            sink.write_block(SampleBlock(k * bs, r))
+        from piezo_hil.telemetry.publisher import RunSummary
+
+        sink.close_run(RunSummary("cap", "", n_blocks * bs, 0, 0, {}, {}, None, 0.0))
+        dt = time.perf_counter() - t0
+        print(f"   {name:<6}{n_blocks * bs / dt:>14,.0f} samples/s  ({n_blocks * bs / dt / FS:.1f}x the 50 kHz stream)")
+    # and the hot path alone
+    rec = begin(Publisher([]))
+    terms = dict.fromkeys(TERMS, 0.5)
+    th = [1.0, 2.0, 3.0, 4.0]
+    m = 200_000
+    t0 = time.perf_counter()
+    for i in range(m):
+        rec.sample(i * DT, 1.0, 2.0, 3.0, 4.0, 5.0, terms, th, 0)
+    dt = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    for i in range(m):
+        pass
+    dt0 = time.perf_counter() - t0
+    rec.close()
+    print(f"   rec.sample alone (no sinks): {(dt - dt0) / m * 1e9:.0f} ns/call")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--ticks", type=int, default=40_000)
+    ap.add_argument("--reps", type=int, default=12)
+    ap.add_argument("--tick-us", type=float, default=15.0, help="target cost of the bare tick")
+    ap.add_argument("--paced-s", type=float, default=5.0)
+    a = ap.parse_args()
+    inner = calibrate(a.tick_us)
+    with tempfile.TemporaryDirectory() as d:
+        tmp = Path(d)
+        loop_us = run_loop(Loop(inner), 20_000, None)[0] / 20_000 * 1e6
+        print(f"bench_telemetry: tick = {inner} controller passes, {loop_us:.1f} µs bare (target {a.tick_us} µs);"
+              f" {os.cpu_count()} cores, load {os.getloadavg()[0]:.2f}")
+        overhead(a.ticks, a.reps, inner, tmp)
+        sustained(a.paced_s, inner, tmp)
+        end_to_end(tmp)
+        capacity(tmp)
+
+
+if __name__ == "__main__":
+    main()
