@@ -151,7 +151,6 @@ class BridgeFirmware:
         self.handshaken = False
         self.code = pon                  # DAC code applied now
         self._pos_q16 = pon << 16        # slew limiter position (Q16.16 codes)
-        self._held_req = pon             # last requested code (held on a miss)
         self.tick = 0                    # samples since power-on
         self.last_rx_s = -math.inf
         self.last_error = Err.OK
@@ -258,7 +257,6 @@ class BridgeFirmware:
         self.last_rx_s = max(self.last_rx_s, now_s)
         self._consec_miss = 0
         self._underrun_open = False
-        self._held_req = self.code
         if self.realtime:
             self._rt_start(now_s)
         return self.state
@@ -372,7 +370,6 @@ class BridgeFirmware:
         self.tick += len(codes)
         self.code = int(codes[-1])
         self._pos_q16 = self.code << 16
-        self._held_req = self.code
         return blk
 
     def go_fault(self, fault: Fault, detail: int, now_s: float) -> None:
@@ -416,7 +413,6 @@ class BridgeFirmware:
             applied, fl = self.limit_block(req)
             blk = self.twin.run_block(applied)
             self.tick += n
-            self._held_req = int(req[-1])
             return self._block_out(seq, block_id, first, 0, applied, fl, blk)
         free = self.board.fifo_capacity - self._fifo_level
         if n > free:
@@ -449,7 +445,7 @@ class BridgeFirmware:
         self.state = State.SERVO
         self._consec_miss = 0
         self._pending = None
-        s = self._servo_sample(self._held_req, 0)
+        s = self._servo_sample(self.code, 0)
         if self.realtime:
             self._rt_next_s = now_s + self._dt_s
         return s
@@ -471,7 +467,6 @@ class BridgeFirmware:
         if self.realtime:
             self._pending = req
             return None
-        self._held_req = req
         return self._servo_sample(req, 0)
 
     def _wd_s(self) -> float:
@@ -537,10 +532,9 @@ class BridgeFirmware:
         if self._pending is not None:
             req = self._pending
             self._pending = None
-            self._held_req = req
             self._consec_miss = 0
         else:
-            req = self._held_req
+            req = self.code
             extra = _MISSED
             self._consec_miss += 1
             self.n["deadline_misses"] += 1
@@ -577,7 +571,6 @@ class BridgeFirmware:
                 self._underrun_open = False
             blk = self.twin.run_block(applied)
             self.tick += k
-            self._held_req = int(req[-1])
             q.pos += k
             self._fifo_level -= k
             sat = np.asarray(blk.saturated, dtype=bool)

@@ -37,6 +37,9 @@ class FramedDevice:
     def receive(self, data: bytes, now_s: float) -> bytes:
         core = self.core
         out: list[bytes] = []
+        if core.realtime:
+            core.advance(now_s)      # ticks that fell due before these bytes arrived
+            self._drain(out)
         for fr in self.decoder.feed(data):
             core.touch(now_s)
             try:
@@ -47,8 +50,6 @@ class FramedDevice:
                 out.append(encode_frame(Msg.ERROR, fr.seq, m.ERROR.pack(
                     int(e.code), fr.msg_type, int(core.state), int(core.fault), e.detail & 0xFFFF)))
         self._sync_bad()
-        if core.realtime:
-            core.advance(now_s)
         self._drain(out)
         return b"".join(out)
 

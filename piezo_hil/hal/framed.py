@@ -245,6 +245,10 @@ class FramedLink:
             data = self.t.read(0.0)
             if data:
                 self._frames.extend(self.dec.feed(data))
-            while self._frames and self._frames[0].msg_type == Msg.SAMPLE:
-                s = self._decode_sample(self._frames.popleft().payload, s[0])
+            while self._frames:
+                fr = self._frames.popleft()
+                if fr.msg_type == Msg.SAMPLE:
+                    s = self._decode_sample(fr.payload, s[0])
+                else:
+                    self._other(fr, seq, "servo_step", True)
         return s

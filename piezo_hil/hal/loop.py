@@ -30,6 +30,7 @@ class LoopTransport:
         self._cut = False
         self._closed = False
         self.bytes_written = 0
+        self._real_clock = clock is time.monotonic
 
     def write(self, data: bytes) -> None:
         if self._closed:
@@ -54,7 +55,8 @@ class LoopTransport:
                 left = deadline - time.monotonic()
                 if left <= 0:
                     break
-                time.sleep(min(left, max(self.device.poll_interval_s(), 0.0), 0.002))
+                if self._real_clock:
+                    time.sleep(min(left, max(self.device.poll_interval_s(), 0.0), 0.002))
         elif self._cut:
             time.sleep(timeout_s)
         data = bytes(self._rx)
