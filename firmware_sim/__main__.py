@@ -1,0 +1,115 @@
+"""``python -m firmware_sim``: serve the emulated bridge, or show a twin's parameters.
+
+    python -m firmware_sim serve --pty                 # prints the device path, e.g. /dev/pts/7
+    python -m firmware_sim serve --tcp 0               # prints the port; open socket://127.0.0.1:PORT
+    python -m firmware_sim serve --pty --twin p753_e501 --seed 3 --realtime
+    python -m firmware_sim serve --tcp 5555 --echo     # a bare echo device (transport tests, raw baseline)
+    python -m firmware_sim inspect --twin p753_e501    # print the twin's parameters
+
+The first line on stdout is the path or the port, flushed before serving starts, so that a
+parent process can read it; everything else (connections, lost links) goes to stderr.
+SIGTERM and SIGINT stop the server cleanly.
+"""
+
+from __future__ import annotations
+
+import argparse
+import signal
+import sys
+from typing import Sequence
+
+from firmware_sim.serve import ByteDevice, print_ready, serve_pty, serve_tcp
+
+
+def build_device(args: argparse.Namespace) -> ByteDevice:
+    """The device a server drives: the emulated firmware, or an echo device."""
+    if args.echo:
+        from firmware_sim.echo import EchoDevice
+
+        return EchoDevice(tick_s=args.echo_tick)
+    try:
+        from firmware_sim.firmware import make_device  # type: ignore[attr-defined]
+    except ImportError as exc:
+        raise SystemExit(f"firmware_sim: the emulated firmware is not available ({exc}); use --echo") from exc
+    return make_device(twin=args.twin, seed=args.seed, realtime=args.realtime)
+
+
+def _cmd_serve(args: argparse.Namespace) -> int:
+    device = build_device(args)
+
+    def on_signal(signum: int, _frame: object) -> None:
+        raise _Stop(signum)
+
+    signal.signal(signal.SIGTERM, on_signal)
+    signal.signal(signal.SIGINT, on_signal)
+    try:
+        if args.pty:
+            serve_pty(device, on_ready=print_ready)
+        else:
+            serve_tcp(device, port=args.tcp, host=args.host, on_ready=lambda p: print_ready(str(p)))
+    except _Stop:
+        pass
+    return 0
+
+
+class _Stop(Exception):
+    """Raised by the SIGTERM/SIGINT handler to leave the serving loop at once."""
+
+
+def _cmd_inspect(args: argparse.Namespace) -> int:
+    try:
+        from firmware_sim import twin as twin_mod  # type: ignore[attr-defined]
+    except ImportError as exc:
+        raise SystemExit(f"firmware_sim inspect: the twin is not available ({exc})") from exc
+    params = twin_mod.load_twin_params(args.twin)
+    describe = getattr(twin_mod, "describe_params", None)
+    if callable(describe):
+        print(describe(params))
+        return 0
+    import dataclasses
+
+    if dataclasses.is_dataclass(params):
+        _print_tree(dataclasses.asdict(params))
+    else:
+        print(params)
+    return 0
+
+
+def _print_tree(d: dict[str, object], indent: str = "") -> None:
+    for key, value in d.items():
+        if isinstance(value, dict):
+            print(f"{indent}{key}:")
+            _print_tree(value, indent + "  ")
+        else:
+            print(f"{indent}{key} = {value}")
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m firmware_sim", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="cmd", required=True)
+
+    serve = sub.add_parser("serve", help="serve the emulated bridge on a pty or a TCP port")
+    where = serve.add_mutually_exclusive_group(required=True)
+    where.add_argument("--pty", action="store_true", help="serve on a new pseudo-terminal; prints its path")
+    where.add_argument("--tcp", type=int, metavar="PORT", help="serve on a loopback TCP port (0: pick one); prints it")
+    serve.add_argument("--host", default="127.0.0.1", help="address to bind with --tcp (default 127.0.0.1)")
+    serve.add_argument("--twin", default="p753_e501", help="twin parameter set (bundled name or path)")
+    serve.add_argument("--seed", type=int, default=0, help="noise seed (same seed, same codes)")
+    serve.add_argument("--realtime", action="store_true", help="pace the firmware by the wall clock (default lockstep)")
+    serve.add_argument("--echo", action="store_true", help="serve an echo device instead of the firmware")
+    serve.add_argument("--echo-tick", type=float, default=None, metavar="S",
+                       help="with --echo: also send one '.' every S seconds (exercises real-time polling)")
+    serve.set_defaults(func=_cmd_serve)
+
+    inspect = sub.add_parser("inspect", help="print a twin's parameters")
+    inspect.add_argument("--twin", default="p753_e501", help="twin parameter set (bundled name or path)")
+    inspect.set_defaults(func=_cmd_inspect)
+
+    args = parser.parse_args(argv)
+    if getattr(args, "tcp", None) is not None and not 0 <= args.tcp <= 65535:
+        parser.error(f"--tcp {args.tcp}: a port is 0..65535")
+    return int(args.func(args))
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,322 @@
+"""Serving a byte device the way a bridge board is reached: on a pty or a loopback TCP port.
+
+Each server drives one :class:`ByteDevice` (docs/architecture.md):
+
+* input from the host -> ``device.receive(data, now)``, whose answer is sent back;
+* no input -> ``device.poll(now)`` again within ``device.poll_interval_s()`` (real-time ticks,
+  watchdog); the loop sleeps in ``poll()`` until then, so an idle lockstep device costs no CPU;
+* the host went away (pty follower closed, TCP peer disconnected) -> ``device.link_lost(now)``.
+
+``now`` is ``time.monotonic()``. The pty server prints nothing itself: the caller gets the
+follower's path through ``on_ready`` (``python -m firmware_sim serve --pty`` prints it), and
+pyserial opens that path like ``/dev/ttyACM0``.
+
+While no host holds the pty open, Linux reports a hang-up on the leader at once, so the pty
+server then checks every ``idle_check_s`` (10 ms) for a host to appear: only the first frame of
+a session can wait that long.
+"""
+
+from __future__ import annotations
+
+import errno
+import math
+import os
+import pty
+import select
+import socket
+import sys
+import termios
+import time
+import tty
+from collections.abc import Callable
+from typing import Protocol, TextIO, runtime_checkable
+
+__all__ = ["ByteDevice", "serve_pty", "serve_tcp", "ServerStats"]
+
+_READ_CHUNK = 65536
+_MAX_PENDING = 4 * 1024 * 1024  # bytes held for a host that does not read; older output is dropped
+_MAX_WAIT_S = 0.5  # upper bound of one wait, so that `stop` is seen
+
+
+@runtime_checkable
+class ByteDevice(Protocol):
+    """What every server (pty, TCP, emulated USB) drives."""
+
+    def receive(self, data: bytes, now_s: float) -> bytes: ...
+
+    def poll(self, now_s: float) -> bytes: ...
+
+    def poll_interval_s(self) -> float: ...
+
+    def link_lost(self, now_s: float) -> None: ...
+
+
+class ServerStats:
+    """Counters a server keeps (printed to the log when it stops)."""
+
+    def __init__(self) -> None:
+        self.sessions = 0
+        self.links_lost = 0
+        self.bytes_in = 0
+        self.bytes_out = 0
+        self.dropped_out = 0
+        self.refused = 0
+
+    def __repr__(self) -> str:
+        return (
+            f"sessions={self.sessions} links_lost={self.links_lost} bytes_in={self.bytes_in} "
+            f"bytes_out={self.bytes_out} dropped_out={self.dropped_out} refused={self.refused}"
+        )
+
+
+class _Pump:
+    """The device side of one server: schedules polls and holds output not yet written."""
+
+    def __init__(self, device: ByteDevice, stats: ServerStats, log: Callable[[str], None]) -> None:
+        self.device = device
+        self.stats = stats
+        self.log = log
+        self.out = bytearray()
+        self.next_poll_s = time.monotonic() + self._interval()
+
+    def _interval(self) -> float:
+        dt = float(self.device.poll_interval_s())
+        return dt if dt >= 0.0 else 0.0
+
+    def wait_s(self, now_s: float) -> float:
+        """How long the server may sleep before the device must be polled (capped)."""
+        if math.isinf(self.next_poll_s):
+            return _MAX_WAIT_S
+        return min(_MAX_WAIT_S, max(0.0, self.next_poll_s - now_s))
+
+    def _queue(self, data: bytes, connected: bool) -> None:
+        if not data or not connected:
+            return
+        self.out += data
+        if len(self.out) > _MAX_PENDING:
+            drop = len(self.out) - _MAX_PENDING
+            del self.out[:drop]
+            self.stats.dropped_out += drop
+            self.log(f"host does not read: dropped {drop} bytes of output")
+
+    def receive(self, data: bytes, now_s: float, connected: bool = True) -> None:
+        self.stats.bytes_in += len(data)
+        self._queue(self.device.receive(data, now_s), connected)
+        self.next_poll_s = now_s + self._interval()
+
+    def maybe_poll(self, now_s: float, connected: bool) -> None:
+        if now_s >= self.next_poll_s:
+            self._queue(self.device.poll(now_s), connected)
+            self.next_poll_s = now_s + self._interval()
+
+    def lost(self, now_s: float, why: str) -> None:
+        self.stats.links_lost += 1
+        self.out.clear()
+        self.device.link_lost(now_s)
+        self.next_poll_s = now_s + self._interval()
+        self.log(f"link lost: {why}")
+
+
+def _stderr_log(msg: str) -> None:
+    print(f"firmware_sim serve: {msg}", file=sys.stderr, flush=True)
+
+
+def _write_some(fd_write: Callable[[bytes], int], out: bytearray, stats: ServerStats) -> None:
+    """Write as much of ``out`` as the descriptor takes now (non-blocking)."""
+    while out:
+        try:
+            n = fd_write(bytes(out))
+        except BlockingIOError:
+            return
+        if n <= 0:
+            return
+        del out[:n]
+        stats.bytes_out += n
+
+
+def serve_pty(
+    device: ByteDevice,
+    *,
+    on_ready: Callable[[str], None],
+    stop: Callable[[], bool] = lambda: False,
+    log: Callable[[str], None] = _stderr_log,
+    idle_check_s: float = 0.01,
+) -> ServerStats:
+    """Serve ``device`` on a new pseudo-terminal until ``stop()`` is true.
+
+    ``on_ready(path)`` is called with the follower's path (``/dev/pts/N``) once the pty exists.
+    Hosts may open and close that path any number of times; each close is a lost link.
+    """
+    stats = ServerStats()
+    leader, follower = pty.openpty()
+    tty.setraw(follower)
+    path = os.ttyname(follower)
+    # The host's open() is what keeps the follower side alive; holding our own copy would
+    # hide the host's hang-up from us.
+    os.close(follower)
+    os.set_blocking(leader, False)
+    pump = _Pump(device, stats, log)
+    poller = select.poll()
+    poller.register(leader, select.POLLIN)
+    connected = False
+    on_ready(path)
+
+    def hang_up(now_s: float, why: str) -> None:
+        nonlocal connected
+        if connected:
+            connected = False
+            pump.lost(now_s, why)
+            try:
+                termios.tcflush(leader, termios.TCIOFLUSH)
+            except termios.error:
+                pass
+
+    try:
+        while not stop():
+            now = time.monotonic()
+            mask = select.POLLIN | (select.POLLOUT if pump.out else 0)
+            poller.modify(leader, mask)
+            events = poller.poll(pump.wait_s(now) * 1000.0)
+            now = time.monotonic()
+            ev = events[0][1] if events else 0
+            if ev & select.POLLIN:
+                try:
+                    data = os.read(leader, _READ_CHUNK)
+                except BlockingIOError:
+                    data = None
+                except OSError as exc:
+                    if exc.errno != errno.EIO:
+                        raise
+                    data = b""
+                if data:
+                    if not connected:
+                        connected = True
+                        stats.sessions += 1
+                        log(f"host connected on {path}")
+                    pump.receive(data, now)
+                    _write_some(lambda b: os.write(leader, b), pump.out, stats)
+                elif data == b"":
+                    ev |= select.POLLHUP
+            if ev & select.POLLHUP:
+                hang_up(now, "the host closed the port")
+                pump.maybe_poll(now, connected)
+                time.sleep(min(idle_check_s, pump.wait_s(time.monotonic())))
+                continue
+            if not connected and not (ev & select.POLLHUP):
+                # poll() no longer reports a hang-up: a host has opened the follower
+                connected = True
+                stats.sessions += 1
+                log(f"host connected on {path}")
+            pump.maybe_poll(now, connected)
+            if pump.out:
+                try:
+                    _write_some(lambda b: os.write(leader, b), pump.out, stats)
+                except OSError as exc:
+                    if exc.errno != errno.EIO:
+                        raise
+                    hang_up(time.monotonic(), "the host closed the port")
+    finally:
+        os.close(leader)
+        log(f"pty server stopped: {stats}")
+    return stats
+
+
+def serve_tcp(
+    device: ByteDevice,
+    *,
+    port: int = 0,
+    host: str = "127.0.0.1",
+    on_ready: Callable[[int], None],
+    stop: Callable[[], bool] = lambda: False,
+    log: Callable[[str], None] = _stderr_log,
+) -> ServerStats:
+    """Serve ``device`` on a TCP port (0: the OS picks one) until ``stop()`` is true.
+
+    ``on_ready(port)`` is called with the bound port. One host at a time: a second
+    connection while one is active is accepted and closed at once (the host sees
+    "socket disconnected"). TCP_NODELAY is set on every connection.
+    """
+    stats = ServerStats()
+    lsock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+    lsock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    lsock.bind((host, port))
+    lsock.listen(4)
+    lsock.setblocking(False)
+    bound = lsock.getsockname()[1]
+    pump = _Pump(device, stats, log)
+    poller = select.poll()
+    poller.register(lsock.fileno(), select.POLLIN)
+    client: socket.socket | None = None
+    on_ready(bound)
+
+    def drop_client(now_s: float, why: str) -> None:
+        nonlocal client
+        if client is None:
+            return
+        poller.unregister(client.fileno())
+        client.close()
+        client = None
+        pump.lost(now_s, why)
+
+    try:
+        while not stop():
+            now = time.monotonic()
+            if client is not None:
+                poller.modify(client.fileno(), select.POLLIN | (select.POLLOUT if pump.out else 0))
+            events = poller.poll(pump.wait_s(now) * 1000.0)
+            now = time.monotonic()
+            for fd, ev in events:
+                if fd == lsock.fileno():
+                    try:
+                        conn, peer = lsock.accept()
+                    except BlockingIOError:
+                        continue
+                    if client is not None:
+                        stats.refused += 1
+                        log(f"refused {peer[0]}:{peer[1]}: one host at a time")
+                        conn.close()
+                        continue
+                    conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+                    conn.setblocking(False)
+                    client = conn
+                    poller.register(conn.fileno(), select.POLLIN)
+                    stats.sessions += 1
+                    log(f"host connected from {peer[0]}:{peer[1]}")
+                elif client is not None and fd == client.fileno():
+                    if ev & (select.POLLIN | select.POLLHUP | select.POLLERR):
+                        try:
+                            data = client.recv(_READ_CHUNK)
+                        except BlockingIOError:
+                            data = None
+                        except OSError as exc:
+                            drop_client(now, f"socket error ({errno.errorcode.get(exc.errno or 0, exc)})")
+                            continue
+                        if data == b"":
+                            drop_client(now, "the host disconnected")
+                            continue
+                        if data:
+                            pump.receive(data, now)
+                    if client is not None and pump.out:
+                        try:
+                            _write_some(client.send, pump.out, stats)
+                        except OSError:
+                            drop_client(now, "the host disconnected while we wrote")
+            pump.maybe_poll(now, client is not None)
+            if client is not None and pump.out:
+                try:
+                    _write_some(client.send, pump.out, stats)
+                except OSError:
+                    drop_client(time.monotonic(), "the host disconnected while we wrote")
+    finally:
+        if client is not None:
+            client.close()
+        lsock.close()
+        log(f"tcp server stopped: {stats}")
+    return stats
+
+
+def print_ready(line: str, stream: TextIO | None = None) -> None:
+    """Print the first line a parent process waits for (path or port) and flush it."""
+    out = stream if stream is not None else sys.stdout
+    out.write(f"{line}\n")
+    out.flush()

@@ -1,0 +1,167 @@
+"""Start a ``python -m firmware_sim serve`` process for a test or a benchmark, and stop it for sure.
+
+    with serve_pty(echo=True) as srv:          # srv.url == "serial:///dev/pts/N"
+        t = open_serial(srv.url)
+        ...
+        srv.kill()                             # the device process dies: the host sees a lost link
+
+    with serve_tcp(twin="p753_e501", seed=1, realtime=True) as srv:   # srv.url == "socket://127.0.0.1:PORT"
+        ...
+
+The server runs in its own process (as on a bench, where the bridge is another machine), its
+stderr goes to a log file (``srv.log()`` reads it), and leaving the ``with`` block always ends
+it: SIGTERM, then SIGKILL after a grace period.
+"""
+
+from __future__ import annotations
+
+import os
+import select
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from pathlib import Path
+
+__all__ = ["ServerHandle", "ServerStartError", "serve_pty", "serve_tcp", "start_server"]
+
+_REPO_ROOT = Path(__file__).resolve().parent.parent
+
+
+class ServerStartError(RuntimeError):
+    """The server process did not report its path/port in time (its log is in the message)."""
+
+
+@dataclass
+class ServerHandle:
+    """A running server process: where to reach it, and how to end it."""
+
+    proc: subprocess.Popen[str]
+    ready_line: str
+    url: str
+    log_path: Path
+    argv: list[str] = field(default_factory=list)
+
+    @property
+    def pid(self) -> int:
+        return self.proc.pid
+
+    def alive(self) -> bool:
+        return self.proc.poll() is None
+
+    def kill(self) -> None:
+        """End the process at once (SIGKILL), as a crash or a pulled cable would."""
+        if self.alive():
+            self.proc.send_signal(signal.SIGKILL)
+        self.proc.wait(timeout=10)
+
+    def stop(self, grace_s: float = 3.0) -> int:
+        """End the process politely (SIGTERM), then by force after ``grace_s``; returns its exit code."""
+        if self.alive():
+            self.proc.send_signal(signal.SIGTERM)
+            try:
+                self.proc.wait(timeout=grace_s)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(timeout=10)
+        if self.proc.stdout is not None:
+            self.proc.stdout.close()
+        return int(self.proc.returncode)
+
+    def log(self) -> str:
+        """What the server wrote to stderr so far."""
+        try:
+            return self.log_path.read_text(errors="replace")
+        except FileNotFoundError:
+            return ""
+
+    def wait_log(self, text: str, timeout_s: float = 5.0) -> bool:
+        """Wait until ``text`` appears in the log (True) or ``timeout_s`` passes (False)."""
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            if text in self.log():
+                return True
+            time.sleep(0.01)
+        return text in self.log()
+
+
+def _server_argv(where: Sequence[str], *, echo: bool, echo_tick_s: float | None, twin: str | None,
+                 seed: int | None, realtime: bool) -> list[str]:
+    argv = [sys.executable, "-m", "firmware_sim", "serve", *where]
+    if echo:
+        argv.append("--echo")
+        if echo_tick_s is not None:
+            argv += ["--echo-tick", repr(echo_tick_s)]
+    if twin is not None:
+        argv += ["--twin", twin]
+    if seed is not None:
+        argv += ["--seed", str(seed)]
+    if realtime:
+        argv.append("--realtime")
+    return argv
+
+
+def start_server(argv: list[str], to_url: Callable[[str], str], timeout_s: float = 20.0) -> ServerHandle:
+    """Start ``argv`` and wait for its first stdout line; ``to_url(line)`` makes the URL."""
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join([str(_REPO_ROOT), *filter(None, [env.get("PYTHONPATH")])])
+    env.setdefault("PYTHONUNBUFFERED", "1")
+    fd, log_name = tempfile.mkstemp(prefix="firmware_sim-serve-", suffix=".log")
+    log_path = Path(log_name)
+    with os.fdopen(fd, "w") as log_file:
+        proc = subprocess.Popen(
+            argv, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=log_file,
+            text=True, env=env, cwd=str(_REPO_ROOT), start_new_session=True,
+        )
+    assert proc.stdout is not None
+    deadline = time.monotonic() + timeout_s
+    line = ""
+    while time.monotonic() < deadline:
+        ready, _, _ = select.select([proc.stdout], [], [], 0.05)
+        if ready:
+            line = proc.stdout.readline().strip()
+            break
+        if proc.poll() is not None:
+            break
+    if not line:
+        if proc.poll() is None:
+            proc.kill()
+        proc.wait(timeout=10)
+        text = log_path.read_text(errors="replace")
+        raise ServerStartError(f"{' '.join(argv)} gave no path/port within {timeout_s:g} s; its log:\n{text}")
+    return ServerHandle(proc=proc, ready_line=line, url=to_url(line), log_path=log_path, argv=argv)
+
+
+@contextmanager
+def _running(handle: ServerHandle) -> Iterator[ServerHandle]:
+    try:
+        yield handle
+    finally:
+        handle.stop()
+        try:
+            handle.log_path.unlink()
+        except FileNotFoundError:
+            pass
+
+
+@contextmanager
+def serve_pty(*, echo: bool = False, echo_tick_s: float | None = None, twin: str | None = None,
+              seed: int | None = None, realtime: bool = False) -> Iterator[ServerHandle]:
+    """A pty server in its own process; ``handle.url`` is ``serial:///dev/pts/N``."""
+    argv = _server_argv(["--pty"], echo=echo, echo_tick_s=echo_tick_s, twin=twin, seed=seed, realtime=realtime)
+    with _running(start_server(argv, lambda line: f"serial://{line}")) as handle:
+        yield handle
+
+
+@contextmanager
+def serve_tcp(*, port: int = 0, echo: bool = False, echo_tick_s: float | None = None, twin: str | None = None,
+              seed: int | None = None, realtime: bool = False) -> Iterator[ServerHandle]:
+    """A loopback TCP server in its own process; ``handle.url`` is ``socket://127.0.0.1:PORT``."""
+    argv = _server_argv(["--tcp", str(port)], echo=echo, echo_tick_s=echo_tick_s, twin=twin, seed=seed,
+                        realtime=realtime)
+    with _running(start_server(argv, lambda line: f"socket://127.0.0.1:{int(line)}")) as handle:
+        yield handle

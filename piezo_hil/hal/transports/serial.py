@@ -1,0 +1,275 @@
+"""Serial-port and TCP transports over pyserial's ``serial_for_url``.
+
+URLs this module opens:
+
+* ``serial:///dev/ttyACM0`` (and ``serial:///dev/pts/7``, ``serial://COM3``) -- a native port;
+  pyserial options go in the query: ``serial:///dev/ttyUSB0?baudrate=921600``;
+* a plain device path, ``/dev/ttyACM0``;
+* any pyserial URL: ``socket://127.0.0.1:PORT`` (TCP, with TCP_NODELAY set here, because
+  pyserial leaves Nagle's algorithm on), ``loop://``, ``rfc2217://host:port``, ``spy://...``.
+
+Reads wait on the port's file descriptor with ``select`` (no busy wait); a native port
+or a socket is read with one system call that takes whatever has arrived.
+"""
+
+from __future__ import annotations
+
+import errno
+import os
+import select
+import socket
+import time
+from urllib.parse import parse_qsl, urlsplit
+
+import serial  # pyserial
+
+from piezo_hil.errors import BridgeConnectionError, BridgeTimeoutError, ConfigError
+from piezo_hil.hal.transports.base import TransportBase, describe_os_error
+
+__all__ = ["open_serial", "SerialTransport", "SocketTransport", "PySerialTransport"]
+
+_READ_CHUNK = 65536
+_DEFAULT_BAUD = 115200  # USB CDC-ACM ignores it; a real UART bridge board would use the query
+_WRITE_TIMEOUT_S = 2.0
+_SERIAL_OPTIONS = {"baudrate": int, "rtscts": bool, "dsrdtr": bool, "xonxoff": bool, "exclusive": bool}
+
+
+def _parse_bool(key: str, value: str) -> bool:
+    low = value.strip().lower()
+    if low in ("1", "true", "yes", "on"):
+        return True
+    if low in ("0", "false", "no", "off"):
+        return False
+    raise ConfigError(f"serial URL option {key}={value!r}: expected 1/0, true/false, yes/no")
+
+
+def _split_native(url: str) -> tuple[str, dict[str, object]]:
+    """``serial:///dev/ttyACM0?baudrate=9600`` -> ("/dev/ttyACM0", {"baudrate": 9600})."""
+    rest = url[len("serial://"):] if url.startswith("serial://") else url
+    path, _, query = rest.partition("?")
+    if not path:
+        raise ConfigError(f"serial URL {url!r} names no port (expected serial:///dev/ttyACM0)")
+    opts: dict[str, object] = {}
+    for key, value in parse_qsl(query, keep_blank_values=True):
+        kind = _SERIAL_OPTIONS.get(key)
+        if kind is None:
+            allowed = ", ".join(sorted(_SERIAL_OPTIONS))
+            raise ConfigError(f"serial URL {url!r}: unknown option {key!r} (allowed: {allowed})")
+        if kind is bool:
+            opts[key] = _parse_bool(key, value)
+        else:
+            try:
+                opts[key] = int(value)
+            except ValueError:
+                raise ConfigError(f"serial URL {url!r}: option {key}={value!r} is not an integer") from None
+    return path, opts
+
+
+def open_serial(url: str, *, write_timeout_s: float = _WRITE_TIMEOUT_S) -> TransportBase:
+    """Open a pyserial link by URL (see module docstring) and return its transport.
+
+    Raises :class:`BridgeConnectionError` when the port cannot be opened, naming the
+    port and the usual cause (missing device, permission: the ``dialout`` group, refused TCP).
+    """
+    if url.startswith("socket://"):
+        return _open_socket(url, write_timeout_s)
+    scheme = urlsplit(url).scheme if "://" in url else ""
+    if scheme in ("", "serial"):
+        path, opts = _split_native(url)
+        opts.setdefault("baudrate", _DEFAULT_BAUD)
+        opts.setdefault("exclusive", True)
+        try:
+            port = serial.serial_for_url(path, timeout=0, write_timeout=write_timeout_s, **opts)
+        except (serial.SerialException, OSError, ValueError) as exc:
+            raise BridgeConnectionError(_open_hint(url, exc)) from exc
+        if hasattr(port, "fileno"):
+            try:
+                port.fileno()
+                return SerialTransport(url, port, write_timeout_s)
+            except (AttributeError, NotImplementedError, serial.SerialException):
+                pass
+        return PySerialTransport(url, port)
+    # any other pyserial URL handler (loop://, rfc2217://, spy://, alt://, ...)
+    try:
+        port = serial.serial_for_url(url, timeout=0, write_timeout=write_timeout_s)
+    except (serial.SerialException, OSError, ValueError) as exc:
+        raise BridgeConnectionError(_open_hint(url, exc)) from exc
+    return PySerialTransport(url, port)
+
+
+def _open_hint(url: str, exc: BaseException) -> str:
+    text = str(exc)
+    hint = ""
+    err = getattr(exc, "errno", None)
+    if err == errno.ENOENT or "No such file" in text:
+        hint = " (no such port: is the board plugged in, or the firmware_sim server running?)"
+    elif err == errno.EACCES or "Permission denied" in text:
+        hint = " (permission denied: add the user to the 'dialout' group, see docs/usb-and-serial-setup.md)"
+    elif "Connection refused" in text:
+        hint = " (connection refused: nothing listens on that port; start `python -m firmware_sim serve --tcp PORT`)"
+    elif "lock" in text.lower() or "busy" in text.lower():
+        hint = " (the port is held by another process)"
+    return f"cannot open {url}: {text}{hint}"
+
+
+def _open_socket(url: str, write_timeout_s: float) -> SocketTransport:
+    try:
+        port = serial.serial_for_url(url, timeout=0, write_timeout=write_timeout_s)
+    except (serial.SerialException, OSError, ValueError) as exc:
+        raise BridgeConnectionError(_open_hint(url, exc)) from exc
+    sock = getattr(port, "_socket", None)
+    if not isinstance(sock, socket.socket):
+        port.close()
+        raise BridgeConnectionError(f"cannot open {url}: pyserial gave no socket object")
+    return SocketTransport(url, port, sock, write_timeout_s)
+
+
+class SerialTransport(TransportBase):
+    """A native port (a tty or a pty) read and written through its file descriptor."""
+
+    kind = "serial"
+
+    def __init__(self, url: str, port: serial.SerialBase, write_timeout_s: float) -> None:
+        super().__init__(url)
+        self._port = port
+        self._fd: int = port.fileno()
+        self._write_timeout_s = write_timeout_s
+        self._poll = select.poll()
+        self._poll.register(self._fd, select.POLLIN | select.POLLPRI)
+
+    def _write(self, data: bytes) -> None:
+        view = memoryview(data)
+        deadline = time.monotonic() + self._write_timeout_s
+        while view:
+            try:
+                n = os.write(self._fd, view)
+            except BlockingIOError:
+                n = 0
+            except OSError as exc:
+                raise self._lost("write", describe_os_error(exc)) from exc
+            view = view[n:]
+            if view:
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    raise BridgeTimeoutError(
+                        f"serial link {self.url}: the device took no data for {self._write_timeout_s:g} s "
+                        f"({len(view)} of {len(data)} bytes unsent)"
+                    )
+                select.select([], [self._fd], [], left)
+
+    def _read(self, timeout_s: float) -> bytes:
+        try:
+            events = self._poll.poll(timeout_s * 1000.0)
+        except InterruptedError:
+            return b""
+        if not events:
+            return b""
+        try:
+            data = os.read(self._fd, _READ_CHUNK)
+        except BlockingIOError:
+            return b""
+        except OSError as exc:
+            raise self._lost("read", describe_os_error(exc)) from exc
+        if not data:
+            # readable with nothing to read: the other end of the tty hung up
+            raise self._lost("read", "port hung up (end of file): device process gone or cable unplugged")
+        return data
+
+    def _close(self) -> None:
+        try:
+            self._port.close()
+        except (serial.SerialException, OSError):
+            pass
+
+
+class SocketTransport(TransportBase):
+    """``socket://host:port``: pyserial opens the TCP connection, we read and write the socket."""
+
+    kind = "socket"
+
+    def __init__(self, url: str, port: serial.SerialBase, sock: socket.socket, write_timeout_s: float) -> None:
+        super().__init__(url)
+        self._port = port
+        self._sock = sock
+        # pyserial leaves Nagle on: a frame written after a small one would wait ~40 ms.
+        sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        sock.settimeout(write_timeout_s)  # sendall blocks at most this long
+        self._write_timeout_s = write_timeout_s
+        self._poll = select.poll()
+        self._poll.register(sock.fileno(), select.POLLIN | select.POLLPRI)
+
+    def _write(self, data: bytes) -> None:
+        try:
+            self._sock.sendall(data)
+        except TimeoutError as exc:
+            raise BridgeTimeoutError(
+                f"socket link {self.url}: the server took no data for {self._write_timeout_s:g} s"
+            ) from exc
+        except OSError as exc:
+            raise self._lost("write", describe_os_error(exc)) from exc
+
+    def _read(self, timeout_s: float) -> bytes:
+        try:
+            events = self._poll.poll(timeout_s * 1000.0)
+        except InterruptedError:
+            return b""
+        if not events:
+            return b""
+        try:
+            data = self._sock.recv(_READ_CHUNK)
+        except (BlockingIOError, TimeoutError):
+            return b""
+        except OSError as exc:
+            raise self._lost("read", describe_os_error(exc)) from exc
+        if not data:
+            raise self._lost("read", "socket disconnected (the server closed the connection or exited)")
+        return data
+
+    def _close(self) -> None:
+        try:
+            self._port.close()
+        except (serial.SerialException, OSError):
+            pass
+
+
+class PySerialTransport(TransportBase):
+    """Any other pyserial URL, read through pyserial's own ``read`` with a timeout."""
+
+    kind = "pyserial"
+
+    def __init__(self, url: str, port: serial.SerialBase) -> None:
+        super().__init__(url)
+        self._port = port
+        self._timeout: float | None = port.timeout
+
+    def _set_timeout(self, timeout_s: float) -> None:
+        if self._timeout != timeout_s:
+            self._port.timeout = timeout_s
+            self._timeout = timeout_s
+
+    def _write(self, data: bytes) -> None:
+        try:
+            self._port.write(data)
+        except serial.SerialTimeoutException as exc:
+            raise BridgeTimeoutError(f"{self.url}: write timed out") from exc
+        except (serial.SerialException, OSError) as exc:
+            raise self._lost("write", str(exc)) from exc
+
+    def _read(self, timeout_s: float) -> bytes:
+        try:
+            self._set_timeout(timeout_s)
+            first = self._port.read(1)
+            if not first:
+                return b""
+            self._set_timeout(0)
+            waiting = self._port.in_waiting
+            rest = self._port.read(waiting) if waiting else b""
+        except (serial.SerialException, OSError) as exc:
+            raise self._lost("read", str(exc)) from exc
+        return bytes(first) + bytes(rest)
+
+    def _close(self) -> None:
+        try:
+            self._port.close()
+        except (serial.SerialException, OSError):
+            pass
