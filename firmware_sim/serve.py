@@ -13,7 +13,9 @@ pyserial opens that path like ``/dev/ttyACM0``.
 
 While no host holds the pty open, Linux reports a hang-up on the leader at once, so the pty
 server then checks every ``idle_check_s`` (10 ms) for a host to appear: only the first frame of
-a session can wait that long.
+a session can wait that long. A pty gives no event for a host opening it, only for the last
+host closing it; so a host that closes the port and reopens it before this process is scheduled
+again is seen as one session (no ``link_lost``). TCP has no such gap: every connection is one.
 """
 
 from __future__ import annotations

@@ -27,7 +27,7 @@ from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 
-__all__ = ["ServerHandle", "ServerStartError", "serve_pty", "serve_tcp", "start_server"]
+__all__ = ["ServerHandle", "ServerStartError", "read_exactly", "serve_pty", "serve_tcp", "start_server"]
 
 _REPO_ROOT = Path(__file__).resolve().parent.parent
 
@@ -165,3 +165,15 @@ def serve_tcp(*, port: int = 0, echo: bool = False, echo_tick_s: float | None = 
                         realtime=realtime)
     with _running(start_server(argv, lambda line: f"socket://127.0.0.1:{int(line)}")) as handle:
         yield handle
+
+
+def read_exactly(transport: object, n: int, timeout_s: float = 5.0) -> bytes:
+    """Read from a host transport until ``n`` bytes arrived; AssertionError if not within ``timeout_s``."""
+    got = bytearray()
+    deadline = time.monotonic() + timeout_s
+    while len(got) < n:
+        left = deadline - time.monotonic()
+        if left <= 0:
+            raise AssertionError(f"only {len(got)} of {n} bytes arrived in {timeout_s:g} s: {bytes(got)[:64]!r}")
+        got += transport.read(min(left, 0.5))  # type: ignore[attr-defined]
+    return bytes(got)
