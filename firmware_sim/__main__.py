@@ -14,6 +14,7 @@ SIGTERM and SIGINT stop the server cleanly.
 from __future__ import annotations
 
 import argparse
+import os
 import signal
 import sys
 from typing import Sequence
@@ -27,6 +28,10 @@ def build_device(args: argparse.Namespace) -> ByteDevice:
         from firmware_sim.echo import EchoDevice
 
         return EchoDevice(tick_s=args.echo_tick)
+    if args.paced_echo is not None:
+        from firmware_sim.echo import PacedEchoDevice
+
+        return PacedEchoDevice(rate_hz=args.paced_echo)
     try:
         from firmware_sim.firmware import make_device  # type: ignore[attr-defined]
     except ImportError as exc:
@@ -34,8 +39,25 @@ def build_device(args: argparse.Namespace) -> ByteDevice:
     return make_device(twin=args.twin, seed=args.seed, realtime=args.realtime)
 
 
+def set_realtime_priority(priority: int) -> str | None:
+    """Run this process under SCHED_FIFO at ``priority`` (1..99), as ``chrt -f`` would.
+
+    Returns None on success, else why not (no permission: needs root or CAP_SYS_NICE).
+    """
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    except (AttributeError, OSError) as exc:
+        return str(exc)
+    return None
+
+
 def _cmd_serve(args: argparse.Namespace) -> int:
     device = build_device(args)
+    if args.rt_priority is not None:
+        why = set_realtime_priority(args.rt_priority)
+        if why is not None:
+            print(f"firmware_sim serve: cannot run SCHED_FIFO {args.rt_priority} ({why}); "
+                  "serving at normal priority", file=sys.stderr, flush=True)
 
     def on_signal(signum: int, _frame: object) -> None:
         raise _Stop(signum)
@@ -99,6 +121,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     serve.add_argument("--echo", action="store_true", help="serve an echo device instead of the firmware")
     serve.add_argument("--echo-tick", type=float, default=None, metavar="S",
                        help="with --echo: also send one '.' every S seconds (exercises real-time polling)")
+    serve.add_argument("--paced-echo", type=float, default=None, metavar="HZ",
+                       help="serve a raw paced servo loop (16-byte samples at HZ, misses counted) instead")
+    serve.add_argument("--rt-priority", type=int, default=None, metavar="N",
+                       help="serve under SCHED_FIFO priority N (1..99), as a real-time bench would; needs root "
+                            "or CAP_SYS_NICE")
     serve.set_defaults(func=_cmd_serve)
 
     inspect = sub.add_parser("inspect", help="print a twin's parameters")
@@ -106,6 +133,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     inspect.set_defaults(func=_cmd_inspect)
 
     args = parser.parse_args(argv)
+    if getattr(args, "paced_echo", None) is not None and not args.paced_echo > 0:
+        parser.error(f"--paced-echo {args.paced_echo}: the rate must be > 0 Hz")
+    if getattr(args, "rt_priority", None) is not None and not 1 <= args.rt_priority <= 99:
+        parser.error(f"--rt-priority {args.rt_priority}: SCHED_FIFO priorities are 1..99")
     if getattr(args, "tcp", None) is not None and not 0 <= args.tcp <= 65535:
         parser.error(f"--tcp {args.tcp}: a port is 0..65535")
     return int(args.func(args))

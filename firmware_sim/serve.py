@@ -4,7 +4,7 @@ Each server drives one :class:`ByteDevice` (docs/architecture.md):
 
 * input from the host -> ``device.receive(data, now)``, whose answer is sent back;
 * no input -> ``device.poll(now)`` again within ``device.poll_interval_s()`` (real-time ticks,
-  watchdog); the loop sleeps in ``poll()`` until then, so an idle lockstep device costs no CPU;
+  watchdog); the loop sleeps in ``select()`` until then, so an idle lockstep device costs no CPU;
 * the host went away (pty follower closed, TCP peer disconnected) -> ``device.link_lost(now)``.
 
 ``now`` is ``time.monotonic()``. The pty server prints nothing itself: the caller gets the
@@ -158,8 +158,6 @@ def serve_pty(
     os.close(follower)
     os.set_blocking(leader, False)
     pump = _Pump(device, stats, log)
-    poller = select.poll()
-    poller.register(leader, select.POLLIN)
     connected = False
     on_ready(path)
 
@@ -173,15 +171,23 @@ def serve_pty(
             except termios.error:
                 pass
 
+    def write_out() -> None:
+        try:
+            _write_some(lambda b: os.write(leader, b), pump.out, stats)
+        except OSError as exc:
+            if exc.errno != errno.EIO:
+                raise
+            hang_up(time.monotonic(), "the host closed the port")
+
+    # select() rather than poll(): its timeout has microsecond resolution, poll()'s only
+    # millisecond, and a real-time device at kHz rates needs the finer one.
     try:
         while not stop():
             now = time.monotonic()
-            mask = select.POLLIN | (select.POLLOUT if pump.out else 0)
-            poller.modify(leader, mask)
-            events = poller.poll(pump.wait_s(now) * 1000.0)
+            readable, writable, _ = select.select([leader], [leader] if pump.out else [], [], pump.wait_s(now))
             now = time.monotonic()
-            ev = events[0][1] if events else 0
-            if ev & select.POLLIN:
+            hung_up = False
+            if readable:
                 try:
                     data = os.read(leader, _READ_CHUNK)
                 except BlockingIOError:
@@ -196,27 +202,22 @@ def serve_pty(
                         stats.sessions += 1
                         log(f"host connected on {path}")
                     pump.receive(data, now)
-                    _write_some(lambda b: os.write(leader, b), pump.out, stats)
+                    write_out()
                 elif data == b"":
-                    ev |= select.POLLHUP
-            if ev & select.POLLHUP:
+                    hung_up = True  # EIO on the leader: no host holds the follower open
+            if hung_up:
                 hang_up(now, "the host closed the port")
                 pump.maybe_poll(now, connected)
                 time.sleep(min(idle_check_s, pump.wait_s(time.monotonic())))
                 continue
-            if not connected and not (ev & select.POLLHUP):
-                # poll() no longer reports a hang-up: a host has opened the follower
+            if not connected and not readable:
+                # the leader no longer reports a hang-up: a host has opened the follower
                 connected = True
                 stats.sessions += 1
                 log(f"host connected on {path}")
             pump.maybe_poll(now, connected)
             if pump.out:
-                try:
-                    _write_some(lambda b: os.write(leader, b), pump.out, stats)
-                except OSError as exc:
-                    if exc.errno != errno.EIO:
-                        raise
-                    hang_up(time.monotonic(), "the host closed the port")
+                write_out()
     finally:
         os.close(leader)
         log(f"pty server stopped: {stats}")
@@ -246,8 +247,6 @@ def serve_tcp(
     lsock.setblocking(False)
     bound = lsock.getsockname()[1]
     pump = _Pump(device, stats, log)
-    poller = select.poll()
-    poller.register(lsock.fileno(), select.POLLIN)
     client: socket.socket | None = None
     on_ready(bound)
 
@@ -255,60 +254,54 @@ def serve_tcp(
         nonlocal client
         if client is None:
             return
-        poller.unregister(client.fileno())
         client.close()
         client = None
         pump.lost(now_s, why)
 
+    def write_out() -> None:
+        if client is not None and pump.out:
+            try:
+                _write_some(client.send, pump.out, stats)
+            except OSError:
+                drop_client(time.monotonic(), "the host disconnected while we wrote")
+
     try:
         while not stop():
             now = time.monotonic()
-            if client is not None:
-                poller.modify(client.fileno(), select.POLLIN | (select.POLLOUT if pump.out else 0))
-            events = poller.poll(pump.wait_s(now) * 1000.0)
+            rlist: list[socket.socket] = [lsock] if client is None else [lsock, client]
+            wlist = [client] if client is not None and pump.out else []
+            readable, _, _ = select.select(rlist, wlist, [], pump.wait_s(now))
             now = time.monotonic()
-            for fd, ev in events:
-                if fd == lsock.fileno():
-                    try:
-                        conn, peer = lsock.accept()
-                    except BlockingIOError:
-                        continue
-                    if client is not None:
-                        stats.refused += 1
-                        log(f"refused {peer[0]}:{peer[1]}: one host at a time")
-                        conn.close()
-                        continue
+            if client is not None and client in readable:
+                try:
+                    data = client.recv(_READ_CHUNK)
+                except BlockingIOError:
+                    data = None
+                except OSError as exc:
+                    drop_client(now, f"socket error ({errno.errorcode.get(exc.errno or 0, exc)})")
+                    data = None
+                if data == b"":
+                    drop_client(now, "the host disconnected")
+                elif data:
+                    pump.receive(data, now)
+                    write_out()
+            if lsock in readable:
+                try:
+                    conn, peer = lsock.accept()
+                except BlockingIOError:
+                    conn = None
+                if conn is not None and client is not None:
+                    stats.refused += 1
+                    log(f"refused {peer[0]}:{peer[1]}: one host at a time")
+                    conn.close()
+                elif conn is not None:
                     conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
                     conn.setblocking(False)
                     client = conn
-                    poller.register(conn.fileno(), select.POLLIN)
                     stats.sessions += 1
                     log(f"host connected from {peer[0]}:{peer[1]}")
-                elif client is not None and fd == client.fileno():
-                    if ev & (select.POLLIN | select.POLLHUP | select.POLLERR):
-                        try:
-                            data = client.recv(_READ_CHUNK)
-                        except BlockingIOError:
-                            data = None
-                        except OSError as exc:
-                            drop_client(now, f"socket error ({errno.errorcode.get(exc.errno or 0, exc)})")
-                            continue
-                        if data == b"":
-                            drop_client(now, "the host disconnected")
-                            continue
-                        if data:
-                            pump.receive(data, now)
-                    if client is not None and pump.out:
-                        try:
-                            _write_some(client.send, pump.out, stats)
-                        except OSError:
-                            drop_client(now, "the host disconnected while we wrote")
             pump.maybe_poll(now, client is not None)
-            if client is not None and pump.out:
-                try:
-                    _write_some(client.send, pump.out, stats)
-                except OSError:
-                    drop_client(time.monotonic(), "the host disconnected while we wrote")
+            write_out()
     finally:
         if client is not None:
             client.close()

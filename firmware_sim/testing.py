@@ -90,8 +90,13 @@ class ServerHandle:
 
 
 def _server_argv(where: Sequence[str], *, echo: bool, echo_tick_s: float | None, twin: str | None,
-                 seed: int | None, realtime: bool) -> list[str]:
+                 seed: int | None, realtime: bool, paced_echo_hz: float | None = None,
+                 rt_priority: int | None = None) -> list[str]:
     argv = [sys.executable, "-m", "firmware_sim", "serve", *where]
+    if rt_priority is not None:
+        argv += ["--rt-priority", str(rt_priority)]
+    if paced_echo_hz is not None:
+        argv += ["--paced-echo", repr(float(paced_echo_hz))]
     if echo:
         argv.append("--echo")
         if echo_tick_s is not None:
@@ -150,19 +155,22 @@ def _running(handle: ServerHandle) -> Iterator[ServerHandle]:
 
 @contextmanager
 def serve_pty(*, echo: bool = False, echo_tick_s: float | None = None, twin: str | None = None,
-              seed: int | None = None, realtime: bool = False) -> Iterator[ServerHandle]:
+              seed: int | None = None, realtime: bool = False,
+              paced_echo_hz: float | None = None, rt_priority: int | None = None) -> Iterator[ServerHandle]:
     """A pty server in its own process; ``handle.url`` is ``serial:///dev/pts/N``."""
-    argv = _server_argv(["--pty"], echo=echo, echo_tick_s=echo_tick_s, twin=twin, seed=seed, realtime=realtime)
+    argv = _server_argv(["--pty"], echo=echo, echo_tick_s=echo_tick_s, twin=twin, seed=seed, realtime=realtime,
+                        paced_echo_hz=paced_echo_hz, rt_priority=rt_priority)
     with _running(start_server(argv, lambda line: f"serial://{line}")) as handle:
         yield handle
 
 
 @contextmanager
 def serve_tcp(*, port: int = 0, echo: bool = False, echo_tick_s: float | None = None, twin: str | None = None,
-              seed: int | None = None, realtime: bool = False) -> Iterator[ServerHandle]:
+              seed: int | None = None, realtime: bool = False,
+              paced_echo_hz: float | None = None, rt_priority: int | None = None) -> Iterator[ServerHandle]:
     """A loopback TCP server in its own process; ``handle.url`` is ``socket://127.0.0.1:PORT``."""
     argv = _server_argv(["--tcp", str(port)], echo=echo, echo_tick_s=echo_tick_s, twin=twin, seed=seed,
-                        realtime=realtime)
+                        realtime=realtime, paced_echo_hz=paced_echo_hz, rt_priority=rt_priority)
     with _running(start_server(argv, lambda line: f"socket://127.0.0.1:{int(line)}")) as handle:
         yield handle
 

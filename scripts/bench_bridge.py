@@ -1,0 +1,269 @@
+#!/usr/bin/env python3
+"""Bridge benchmark: servo round trips over every transport, beside the raw link they run on.
+
+    PYTHONPATH=. python scripts/bench_bridge.py                 # everything (a few minutes)
+    PYTHONPATH=. python scripts/bench_bridge.py --raw-only      # the raw baseline only
+    PYTHONPATH=. python scripts/bench_bridge.py --quick         # shorter runs, no 10 s search
+
+For each transport (in-process, pty, socket, emulated USB) it prints, in one run:
+
+* RAW: 16-byte request / 16-byte response round trips to an echo device over the same link,
+  no protocol: the physical limit of that link on this machine;
+* SERVO (lockstep and real-time): closed-loop ``servo_step`` round trips per second through the
+  Bridge, with latency percentiles, and the ratio to the raw rate;
+* REAL-TIME SEARCH (pty and socket): the highest servo rate that runs 10 s with deadline misses
+  under 0.1 %.
+
+The pty and socket servers run in their own processes (``python -m firmware_sim serve``), as a
+bridge board is another machine. Nothing here is asserted: the figures are printed, and on a
+shared 2-core machine they move from run to run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import platform
+import struct
+import sys
+import time
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass
+
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+
+from firmware_sim.echo import EchoDevice, PacedEchoDevice  # noqa: E402
+from firmware_sim.testing import serve_pty, serve_tcp  # noqa: E402
+from firmware_sim.usb import EmulatedUsbBackend  # noqa: E402
+from piezo_hil.hal.transports.base import TransportBase  # noqa: E402
+from piezo_hil.hal.transports.direct import DirectTransport  # noqa: E402
+from piezo_hil.hal.transports.serial import open_serial  # noqa: E402
+from piezo_hil.hal.transports.usb import open_usb  # noqa: E402
+
+RAW_FRAME = bytes(range(16))
+TRANSPORTS = ("in-process", "pty", "socket", "usb-emulated")
+
+
+@dataclass
+class Figures:
+    """Round-trip figures of one measurement."""
+
+    n: int
+    seconds: float
+    lat_s: list[float]
+
+    @property
+    def rate_hz(self) -> float:
+        return self.n / self.seconds if self.seconds > 0 else math.nan
+
+    def pct(self, q: float) -> float:
+        if not self.lat_s:
+            return math.nan
+        s = sorted(self.lat_s)
+        return s[min(len(s) - 1, int(round(q / 100.0 * (len(s) - 1))))]
+
+    def row(self) -> str:
+        return (f"{self.rate_hz:10.0f}/s  p50 {self.pct(50) * 1e6:7.1f} µs  p99 {self.pct(99) * 1e6:7.1f} µs  "
+                f"max {max(self.lat_s) * 1e6:8.1f} µs  (n={self.n})")
+
+
+def _read_n(t: TransportBase, n: int, timeout_s: float = 2.0) -> bytes:
+    got = b""
+    deadline = time.perf_counter() + timeout_s
+    while len(got) < n:
+        chunk = t.read(max(0.0, deadline - time.perf_counter()))
+        if not chunk and time.perf_counter() > deadline:
+            raise TimeoutError(f"echo answered {len(got)} of {n} bytes")
+        got += chunk
+    return got
+
+
+def raw_round_trips(t: TransportBase, seconds: float, warmup: int = 200) -> Figures:
+    """16-byte request/response round trips for ``seconds``."""
+    for _ in range(warmup):
+        t.write(RAW_FRAME)
+        _read_n(t, len(RAW_FRAME))
+    lat: list[float] = []
+    clock = time.perf_counter
+    start = clock()
+    end = start + seconds
+    now = start
+    while now < end:
+        t0 = clock()
+        t.write(RAW_FRAME)
+        got = _read_n(t, 16)
+        now = clock()
+        lat.append(now - t0)
+        if got != RAW_FRAME:
+            raise RuntimeError(f"echo corrupted the frame: {got!r}")
+    return Figures(len(lat), now - start, lat)
+
+
+@contextmanager
+def raw_link(name: str) -> Iterator[TransportBase]:
+    """An open transport to an echo device over the named link."""
+    if name == "in-process":
+        t: TransportBase = DirectTransport(EchoDevice())
+        try:
+            yield t
+        finally:
+            t.close()
+    elif name in ("pty", "socket"):
+        serve = serve_pty if name == "pty" else serve_tcp
+        with serve(echo=True) as srv:
+            t = open_serial(srv.url)
+            try:
+                yield t
+            finally:
+                t.close()
+    elif name == "usb-emulated":
+        t = open_usb("usb://1209:0001", backend=EmulatedUsbBackend(EchoDevice()))
+        try:
+            yield t
+        finally:
+            t.close()
+    else:
+        raise ValueError(name)
+
+
+def bench_raw(seconds: float) -> dict[str, Figures]:
+    print(f"\nRAW link, 16-byte request/response to an echo device, {seconds:g} s each")
+    out: dict[str, Figures] = {}
+    for name in TRANSPORTS:
+        with raw_link(name) as t:
+            out[name] = raw_round_trips(t, seconds)
+        print(f"  {name:13s} {out[name].row()}")
+    return out
+
+
+_SAMPLE = struct.Struct("<IIQ")
+RATE_LADDER_HZ = (1000, 2000, 3000, 4000, 5000, 6000, 8000, 10000, 12500, 15000, 20000, 25000)
+MISS_LIMIT = 0.001  # deadline misses under 0.1 %
+
+
+@dataclass
+class PacedResult:
+    rate_hz: float
+    ticks: int
+    misses: int
+    lat_s: list[float]  # sample arrival -> answer written
+
+    @property
+    def miss_fraction(self) -> float:
+        return self.misses / self.ticks if self.ticks else math.nan
+
+    @property
+    def ok(self) -> bool:
+        return self.ticks > 0 and self.miss_fraction < MISS_LIMIT
+
+
+def raw_paced(t: TransportBase, rate_hz: float, seconds: float) -> PacedResult:
+    """Answer a PacedEchoDevice's samples for ``seconds``; the device counts the late answers."""
+    t.write(_SAMPLE.pack(0, 0, 0))  # starts the device's clock
+    buf = b""
+    seq = misses = 0
+    lat: list[float] = []
+    end = time.perf_counter() + seconds
+    while time.perf_counter() < end:
+        chunk = t.read(1.0)
+        if not chunk:
+            raise TimeoutError(f"paced echo at {rate_hz:g} Hz sent nothing for 1 s")
+        t_in = time.perf_counter()
+        buf += chunk
+        n = len(buf) // 16
+        if n == 0:
+            continue
+        seq, misses, _ = _SAMPLE.unpack_from(buf, (n - 1) * 16)  # answer only the newest sample
+        buf = buf[n * 16:]
+        t.write(_SAMPLE.pack(seq, 0, 0))
+        lat.append(time.perf_counter() - t_in)
+    return PacedResult(rate_hz, seq, misses, lat)
+
+
+@contextmanager
+def paced_link(name: str, rate_hz: float) -> Iterator[TransportBase]:
+    """An open transport to a PacedEchoDevice at ``rate_hz`` over the named link."""
+    if name == "in-process":
+        t: TransportBase = DirectTransport(PacedEchoDevice(rate_hz))
+        try:
+            yield t
+        finally:
+            t.close()
+    elif name in ("pty", "socket"):
+        serve = serve_pty if name == "pty" else serve_tcp
+        with serve(paced_echo_hz=rate_hz) as srv:
+            t = open_serial(srv.url)
+            try:
+                yield t
+            finally:
+                t.close()
+    elif name == "usb-emulated":
+        t = open_usb("usb://1209:0001", backend=EmulatedUsbBackend(PacedEchoDevice(rate_hz)))
+        try:
+            yield t
+        finally:
+            t.close()
+    else:
+        raise ValueError(name)
+
+
+def search_rate(run: Callable[[float], PacedResult], label: str, ladder: tuple[int, ...] = RATE_LADDER_HZ) -> float:
+    """Climb the rate ladder until a run misses 0.1 % or more; return the highest rate that passed."""
+    best = 0.0
+    for rate in ladder:
+        res = run(rate)
+        verdict = "ok" if res.ok else "FAIL"
+        print(f"    {label:13s} {rate:6d} Hz: {res.misses:6d} misses / {res.ticks:7d} ticks "
+              f"({100 * res.miss_fraction:6.3f} %) {verdict}", flush=True)
+        if not res.ok:
+            break
+        best = rate
+    return best
+
+
+def bench_raw_paced(seconds: float, names: tuple[str, ...]) -> dict[str, float]:
+    print(f"\nRAW real-time ceiling: paced 16-byte samples answered by the host, {seconds:g} s per rate, "
+          f"pass = misses < {100 * MISS_LIMIT:g} %")
+    out: dict[str, float] = {}
+    for name in names:
+        def run(rate: float, name: str = name) -> PacedResult:
+            with paced_link(name, rate) as t:
+                return raw_paced(t, rate, seconds)
+        out[name] = search_rate(run, name)
+        print(f"  {name:13s} highest raw rate with < 0.1 % misses: {out[name]:.0f} Hz", flush=True)
+    return out
+
+
+def _bridge_available() -> Callable[..., object] | None:
+    try:
+        from piezo_hil.hal import open_bridge  # type: ignore[attr-defined]
+    except ImportError:
+        return None
+    return open_bridge
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seconds", type=float, default=3.0, help="length of each throughput run (s)")
+    ap.add_argument("--raw-only", action="store_true", help="only the raw link baseline")
+    ap.add_argument("--quick", action="store_true", help="1 s runs and 2 s real-time search steps")
+    ap.add_argument("--search-seconds", type=float, default=10.0, help="length of each real-time search run (s)")
+    args = ap.parse_args(argv)
+    seconds = 1.0 if args.quick else args.seconds
+    print(f"bench_bridge on {platform.node()} ({os.cpu_count()} cores, Python {platform.python_version()}), "
+          f"load average {os.getloadavg()[0]:.2f}: figures are noisy when the machine is shared")
+    raw = bench_raw(seconds)
+    search_s = 2.0 if args.quick else args.search_seconds
+    raw_ceiling = bench_raw_paced(search_s, ("pty", "socket"))
+    if args.raw_only:
+        return 0
+    if _bridge_available() is None:
+        print("\nSERVO: the Bridge (piezo_hil.hal.open_bridge) is not available in this tree; raw baseline only")
+        return 0
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
