@@ -159,7 +159,6 @@ def serve_pty(
     os.set_blocking(leader, False)
     pump = _Pump(device, stats, log)
     connected = False
-    on_ready(path)
 
     def hang_up(now_s: float, why: str) -> None:
         nonlocal connected
@@ -182,6 +181,7 @@ def serve_pty(
     # select() rather than poll(): its timeout has microsecond resolution, poll()'s only
     # millisecond, and a real-time device at kHz rates needs the finer one.
     try:
+        on_ready(path)
         while not stop():
             now = time.monotonic()
             readable, writable, _ = select.select([leader], [leader] if pump.out else [], [], pump.wait_s(now))
@@ -248,7 +248,6 @@ def serve_tcp(
     bound = lsock.getsockname()[1]
     pump = _Pump(device, stats, log)
     client: socket.socket | None = None
-    on_ready(bound)
 
     def drop_client(now_s: float, why: str) -> None:
         nonlocal client
@@ -266,6 +265,7 @@ def serve_tcp(
                 drop_client(time.monotonic(), "the host disconnected while we wrote")
 
     try:
+        on_ready(bound)
         while not stop():
             now = time.monotonic()
             rlist: list[socket.socket] = [lsock] if client is None else [lsock, client]

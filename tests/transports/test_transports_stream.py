@@ -209,4 +209,15 @@ def test_servers_exit_cleanly_on_sigterm(pty_echo) -> None:
     assert pty_echo.alive()
     assert pty_echo.stop() == 0
     assert "pty server stopped" in pty_echo.log()
-    assert not os.path.exists(pty_echo.ready_line) or not pty_echo.alive()
+    assert not os.path.exists(pty_echo.ready_line)  # the pty went with its server
+
+
+def test_bridge_layer_url_options_pass_through(tcp_echo, pty_echo) -> None:
+    # ?timeout= is the Bridge's reply timeout: the transports must accept and ignore it
+    for url in (f"{tcp_echo.url}?timeout=2.5", f"{pty_echo.url}?timeout=2.5&baudrate=9600"):
+        t = open_serial(url)
+        try:
+            t.write(b"opt")
+            assert read_exactly(t, 3) == b"opt"
+        finally:
+            t.close()

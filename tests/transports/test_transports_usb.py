@@ -176,3 +176,7 @@ def test_url_fields_parse() -> None:
     spec = parse_usb_url("usb://abcd:ef01?serial=S1&emulated=1&twin=other&seed=4&realtime=1")
     assert (spec.vid, spec.pid, spec.serial, spec.emulated, spec.twin, spec.seed, spec.realtime) == (
         0xABCD, 0xEF01, "S1", True, "other", 4, True)
+
+
+def test_bridge_layer_timeout_option_is_accepted() -> None:
+    assert parse_usb_url("usb://1209:0001?timeout=2&serial=X").serial == "X"

@@ -28,6 +28,8 @@ __all__ = [
     "BridgeConnectionError",
     "BridgeTimeoutError",
     "describe_os_error",
+    "BRIDGE_URL_OPTIONS",
+    "strip_bridge_options",
 ]
 
 
@@ -114,6 +116,20 @@ class TransportBase:
         except Exception:  # noqa: BLE001 - the link is already gone; closing is best effort
             pass
         return BridgeConnectionError(f"{self.kind} link {self.url} lost on {what}: {detail}")
+
+
+#: URL query keys read by the Bridge layer above the transport (e.g. ``?timeout=1.0``, the reply
+#: timeout in s); transports accept them in their URLs and leave them alone.
+BRIDGE_URL_OPTIONS = frozenset({"timeout"})
+
+
+def strip_bridge_options(url: str) -> str:
+    """``socket://h:1?timeout=2&logging=debug`` -> ``socket://h:1?logging=debug`` (see BRIDGE_URL_OPTIONS)."""
+    base, sep, query = url.partition("?")
+    if not sep:
+        return url
+    kept = [kv for kv in query.split("&") if kv and kv.split("=", 1)[0] not in BRIDGE_URL_OPTIONS]
+    return f"{base}?{'&'.join(kept)}" if kept else base
 
 
 def describe_os_error(exc: OSError) -> str:

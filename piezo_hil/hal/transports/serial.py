@@ -24,7 +24,7 @@ from urllib.parse import parse_qsl, urlsplit
 import serial  # pyserial
 
 from piezo_hil.errors import BridgeConnectionError, BridgeTimeoutError, ConfigError
-from piezo_hil.hal.transports.base import TransportBase, describe_os_error
+from piezo_hil.hal.transports.base import TransportBase, describe_os_error, strip_bridge_options
 
 __all__ = ["open_serial", "SerialTransport", "SocketTransport", "PySerialTransport"]
 
@@ -70,7 +70,9 @@ def open_serial(url: str, *, write_timeout_s: float = _WRITE_TIMEOUT_S) -> Trans
 
     Raises :class:`BridgeConnectionError` when the port cannot be opened, naming the
     port and the usual cause (missing device, permission: the ``dialout`` group, refused TCP).
+    Query keys of the Bridge layer (``timeout``) are accepted and ignored here.
     """
+    url = strip_bridge_options(url)
     if url.startswith("socket://"):
         return _open_socket(url, write_timeout_s)
     scheme = urlsplit(url).scheme if "://" in url else ""

@@ -28,7 +28,7 @@ import usb.core
 import usb.util
 
 from piezo_hil.errors import BridgeConnectionError, BridgeTimeoutError, ConfigError
-from piezo_hil.hal.transports.base import TransportBase
+from piezo_hil.hal.transports.base import BRIDGE_URL_OPTIONS, TransportBase
 
 __all__ = ["open_usb", "UsbTransport", "UsbUrl", "parse_usb_url", "DEFAULT_VID", "DEFAULT_PID"]
 
@@ -87,6 +87,8 @@ def parse_usb_url(url: str) -> UsbUrl:
             raise ConfigError(f"USB URL {url!r}: VID and PID are 16-bit (0000..ffff)")
     fields: dict[str, object] = {"vid": vid, "pid": pid}
     for key, value in parse_qsl(parts.query, keep_blank_values=True):
+        if key in BRIDGE_URL_OPTIONS:
+            continue  # read by the Bridge layer
         if key not in _QUERY_KEYS:
             raise ConfigError(f"USB URL {url!r}: unknown option {key!r} (allowed: {', '.join(_QUERY_KEYS)})")
         if key in ("emulated", "realtime"):
