@@ -53,13 +53,13 @@ class FramedLink:
         self._tick_ref = 0
 
     # ------------------------------------------------------------------ low level
-    def _send(self, t: int, payload: bytes = b"") -> int:
+    def _send(self, t: int, payload: bytes = b"", what: str = "") -> int:
         seq = self._seq
         self._seq = (seq + 1) & 0xFF
         try:
             self.t.write(encode_frame(t, seq, payload))
         except BridgeConnectionError as e:
-            raise BridgeConnectionError(self._lost_text(Msg(t).name, str(e))) from e
+            raise BridgeConnectionError(self._lost_text(what or Msg(t).name, str(e))) from e
         return seq
 
     def _next(self, deadline: float, what: str) -> Frame:
@@ -89,7 +89,7 @@ class FramedLink:
                 f"output to the safe {safe_v:.3f} V within {w.safe_ramp_us / 1e6:g} s.")
 
     def _request(self, t: Msg, payload: bytes, expect: Msg, what: str, fault_raises: bool = True) -> Frame:
-        seq = self._send(t, payload)
+        seq = self._send(t, payload, what)
         deadline = time.monotonic() + self.timeout_s
         while True:
             fr = self._next(deadline, what)
@@ -179,7 +179,7 @@ class FramedLink:
                 payload = m.STREAM_HEAD.pack(self._block_id, len(b), StreamFlag.LAST if i == nb - 1 else 0) \
                     + b.astype("<u2").tobytes()
                 self._block_id = (self._block_id + 1) & 0xFFFFFFFF
-                inflight.append((self._send(Msg.STREAM, payload), len(b)))
+                inflight.append((self._send(Msg.STREAM, payload, "stream"), len(b)))
                 level += len(b)
                 i += 1
             seq, n = inflight[0]
@@ -229,7 +229,7 @@ class FramedLink:
         return self._decode_sample(fr.payload, self._tick_ref)
 
     def servo_out(self, tick: int, code: int) -> tuple[int, int, int, int, float]:
-        seq = self._send(Msg.SERVO_OUT, _SERVO_OUT(tick & 0xFFFFFFFF, code))
+        seq = self._send(Msg.SERVO_OUT, _SERVO_OUT(tick & 0xFFFFFFFF, code), "servo_step")
         deadline = time.monotonic() + self.timeout_s
         while True:
             fr = self._next(deadline, "servo_step")

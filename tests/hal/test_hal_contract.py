@@ -8,12 +8,14 @@ with the same seed: the firmware takes the same physics path whatever carries th
 from __future__ import annotations
 
 import time
-from typing import Callable
+import contextlib
+from typing import Callable, Iterator
 
 import numpy as np
 import pytest
 
-from piezo_hil.errors import FaultError, LifecycleError
+from firmware_sim.testing import serve_pty, serve_tcp
+from piezo_hil.errors import BridgeConnectionError, BridgeTimeoutError, FaultError, LifecycleError
 from piezo_hil.hal import Bridge, BridgeConfig, open_bridge
 from piezo_hil.protocol.messages import Fault, SampleFlag
 
@@ -28,15 +30,59 @@ def _in_process(url: str) -> Opener:
     return lambda: open_bridge(url)
 
 
-BACKENDS: dict[str, Callable[[pytest.FixtureRequest], Opener]] = {
-    "twin": lambda req: _in_process(f"twin://?seed={SEED}"),
-    "twin+framed": lambda req: _in_process(f"twin+framed://?seed={SEED}"),
-}
+class _Served:
+    """Server processes for one test module: shared ones, and fresh ones on demand."""
+
+    def __init__(self) -> None:
+        self._stack = contextlib.ExitStack()
+
+    def start(self, kind: str) -> Opener:
+        if kind == "usb":
+            # the emulated pyusb backend: pyusb drives it as it drives libusb
+            from firmware_sim.firmware import make_device
+            from firmware_sim.usb import EmulatedUsbBackend
+            backend = EmulatedUsbBackend(make_device(seed=SEED))
+            op = lambda: open_bridge("usb://1209:0001?timeout=5", backend=backend)  # noqa: E731
+            op.kill = backend.unplug  # type: ignore[attr-defined]
+            return op
+        serve = serve_pty if kind == "pty" else serve_tcp
+        srv = self._stack.enter_context(serve(twin="p753_e501", seed=SEED))
+        op = lambda: open_bridge(srv.url + "?timeout=5")  # noqa: E731
+        op.kill = srv.kill  # type: ignore[attr-defined]
+        return op
+
+    def close(self) -> None:
+        self._stack.close()
 
 
-@pytest.fixture(params=sorted(BACKENDS))
-def opener(request: pytest.FixtureRequest) -> Opener:
-    return BACKENDS[request.param](request)
+KINDS = ["twin", "twin+framed", "pty", "socket", "usb"]
+
+
+def _open(kind: str, servers: _Served) -> Opener:
+    if kind in ("twin", "twin+framed"):
+        return _in_process(f"{kind}://?seed={SEED}")
+    return servers.start(kind)
+
+
+@pytest.fixture(scope="module")
+def _module_servers() -> Iterator[_Served]:
+    s = _Served()
+    yield s
+    s.close()
+
+
+@pytest.fixture(scope="module", params=KINDS)
+def opener(request: pytest.FixtureRequest, _module_servers: _Served) -> Opener:
+    """One device per backend, shared by the tests of this module (its twin has a history)."""
+    return _open(request.param, _module_servers)
+
+
+@pytest.fixture(params=KINDS)
+def fresh_opener(request: pytest.FixtureRequest) -> Iterator[Opener]:
+    """A new device (new server process) for one test: its twin starts like a fresh twin://."""
+    s = _Served()
+    yield _open(request.param, s)
+    s.close()
 
 
 def _wave(n: int = 2300) -> np.ndarray:
@@ -44,14 +90,6 @@ def _wave(n: int = 2300) -> np.ndarray:
     u = 4.0 + 5.0 * np.sin(2 * np.pi * 40.0 * t)        # peaks at 9 V
     u[1500:1510] = 11.5                                  # beyond u_max: must be clamped
     return u
-
-
-def _reference_stream(u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    with open_bridge(f"twin://?seed={SEED}") as ref:
-        ref.configure(CFG)
-        ref.arm()
-        r = ref.stream(u)
-        return r.adc_codes.copy(), r.flags.copy()
 
 
 def _servo_run(b: Bridge, n: int = 300) -> list[tuple[int, float, float, int]]:
@@ -78,40 +116,52 @@ def test_contract_handshake(opener: Opener) -> None:
         assert b.phase == "open"
 
 
-def test_contract_stream_bit_identical_to_in_process(opener: Opener) -> None:
+def test_contract_stream_and_servo_bit_identical_to_in_process(fresh_opener: Opener) -> None:
     u = _wave()
-    ref_codes, ref_flags = _reference_stream(u)
-    with opener() as b:
-        b.configure(CFG)
-        b.arm()
-        r = b.stream(u)
-        assert len(r.y_um) == len(u)
-        assert np.array_equal(r.adc_codes, ref_codes)
-        assert np.array_equal(r.flags, ref_flags)
-        assert r.true_um is not None and abs(r.true_um[-1] - r.y_um[-1]) < 0.2
-        assert b.true_position_um is not None
-        b.disarm()
-
-
-def test_contract_servo_bit_identical_to_in_process(opener: Opener) -> None:
     with open_bridge(f"twin://?seed={SEED}") as ref:
         ref.configure(CFG)
         ref.arm()
-        want = _servo_run(ref)
+        want = ref.stream(u)
+        want_servo = _servo_run(ref)
+    with fresh_opener() as b:
+        b.configure(CFG)
+        b.arm()
+        r = b.stream(u)
+        got_servo = _servo_run(b)
+        b.disarm()
+    assert len(r.y_um) == len(u)
+    assert np.array_equal(r.adc_codes, want.adc_codes)
+    assert np.array_equal(r.flags, want.flags)
+    assert np.array_equal(r.y_um, want.y_um)
+    assert r.true_um is not None and abs(r.true_um[-1] - r.y_um[-1]) < 0.2
+    assert got_servo == want_servo
+    ticks = [g[0] for g in got_servo]
+    assert ticks == list(range(ticks[0], ticks[0] + len(ticks)))
+
+
+def test_contract_servo_mode(opener: Opener) -> None:
     with opener() as b:
         b.configure(CFG)
         b.arm()
-        got = _servo_run(b)
+        s0 = b.servo_begin()
+        ys = []
+        s = s0
+        for k in range(400):
+            s = b.servo_step(5.0)
+            ys.append(s.y_um)
+            assert s.tick == s0.tick + k + 1
+        assert s.u_applied_v == pytest.approx(5.0, abs=b.info.u_lsb_v)
+        assert b.true_position_um is not None
+        b.servo_end()
         b.disarm()
-    assert got == want
-    ticks = [g[0] for g in got]
-    assert ticks == list(range(ticks[0], ticks[0] + len(ticks)))
+    assert ys[-1] > ys[0] + 1.0                       # the stage moved toward the 5 V position
 
 
 def test_contract_limits_clamp_and_report(opener: Opener) -> None:
     u = _wave()
     with opener() as b:
         b.configure(CFG)
+        before = b.status().clamped
         b.arm()
         r = b.stream(u)
         over = u > CFG.u_max_v
@@ -124,7 +174,8 @@ def test_contract_limits_clamp_and_report(opener: Opener) -> None:
         assert s.flags & SampleFlag.CLAMPED and s.u_applied_v >= CFG.u_min_v
         b.servo_end()
         st = b.status()
-        assert st.clamped == int(over.sum()) + 2 and st.fault == Fault.NONE
+        assert st.clamped - before == int(over.sum()) + 2 and st.fault == Fault.NONE
+        b.disarm()
 
 
 def test_contract_watchdog_fault_and_recovery(opener: Opener) -> None:
@@ -182,3 +233,25 @@ def test_contract_close_and_reopen(opener: Opener) -> None:
         r = b2.stream(np.full(50, 0.5))
         assert len(r.y_um) == 50
         b2.disarm()
+
+
+@pytest.mark.parametrize("kind", ["pty", "socket", "usb"])
+def test_contract_link_loss_mid_run_raises_what_happened(kind: str) -> None:
+    s = _Served()
+    try:
+        op = s.start(kind)
+        b = op()
+        b.configure(CFG)
+        b.arm()
+        b.servo_begin()
+        for _ in range(20):
+            b.servo_step(3.0)
+        op.kill()                                  # the device process dies / the cable is pulled
+        with pytest.raises((BridgeConnectionError, BridgeTimeoutError)) as ei:
+            for _ in range(3):
+                b.servo_step(3.0)
+        msg = str(ei.value)
+        assert "servo_step" in msg and "watchdog" in msg and "safe" in msg
+        b.close()                                  # closing a dead link is quiet
+    finally:
+        s.close()
