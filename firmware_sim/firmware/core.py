@@ -16,9 +16,10 @@ not at all. The watchdog always runs on the wall clock (``now_s``), in both mode
 from __future__ import annotations
 
 import math
+import struct
 from collections import deque
 from dataclasses import dataclass, field
-from typing import Any, Callable, NamedTuple
+from typing import Any, Callable
 
 import numpy as np
 
@@ -47,6 +48,14 @@ _MISSED = int(SampleFlag.MISSED)
 _UNDERRUN = int(SampleFlag.UNDERRUN)
 _RAMP = int(SampleFlag.SAFE_RAMP)
 _ARMED_STATES = (State.ARMED, State.STREAMING, State.SERVO)
+_S_SERVO = int(State.SERVO)
+_NAN = math.nan
+_F32 = struct.Struct("<f")
+
+
+def _f32_round(x: float) -> float:
+    """Round to float32, as the wire carries it (so every backend reports the same truth)."""
+    return _F32.unpack(_F32.pack(x))[0]
 
 
 class DeviceError(Exception):
@@ -84,14 +93,9 @@ class BoardSpec:
         return min(max(c, 0), (1 << self.dac_bits) - 1)
 
 
-class Sample(NamedTuple):
-    """One servo sample: tick, ADC code, DAC code applied at that tick, flags, truth µm (or nan)."""
-
-    tick: int
-    adc: int
-    applied: int
-    flags: int
-    truth_um: float
+# One servo sample: (tick, ADC code, DAC code applied at that tick, flags, truth µm or nan).
+# A plain tuple: it is built once per tick.
+Sample = tuple[int, int, int, int, float]
 
 
 @dataclass
@@ -291,28 +295,8 @@ class BridgeFirmware:
                       n["late_outputs"])
 
     # -------------------------------------------------------------- safety core
-    def limit_one(self, req: int) -> tuple[int, int]:
-        """Clamp then slew-limit one requested code: -> (applied code, flags)."""
-        flags = 0
-        if req < self._lo:
-            req, flags = self._lo, _CLAMPED
-        elif req > self._hi:
-            req, flags = self._hi, _CLAMPED
-        s = self._slew
-        target = req << 16
-        pos = self._pos_q16
-        if s != SLEW_UNLIMITED and abs(target - pos) > s:
-            pos = pos + s if target > pos else pos - s
-            flags |= _SLEW
-        else:
-            pos = target
-        self._pos_q16 = pos
-        code = (pos + 0x8000) >> 16
-        self.code = code
-        return code, flags
-
     def limit_block(self, req: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Vectorised :meth:`limit_one` over a block of requested codes (int64)."""
+        """Clamp then slew-limit a block of requested codes (int64): -> (applied codes, flags) (§6)."""
         clamped = np.clip(req, self._lo, self._hi)
         flags = np.where(clamped != req, _CLAMPED, 0).astype(np.uint8)
         s = self._slew
@@ -455,8 +439,9 @@ class BridgeFirmware:
 
         Lockstep: applied at once, returns the next sample. Real-time: stored until the
         next tick (late answers are counted and dropped); returns None.
+        This is the per-tick path: module constants, no enum lookups, a plain tuple back.
         """
-        if self.state != State.SERVO:
+        if self.state != _S_SERVO:
             self._guard(now_s, State.SERVO)
         if tick != self._servo_tick:
             if self.realtime and tick < self._servo_tick:
@@ -473,21 +458,38 @@ class BridgeFirmware:
         return self.cfg.watchdog_us * 1e-6 if self.cfg is not None else math.inf
 
     def _servo_sample(self, req: int, extra: int) -> Sample:
-        code, flags = self.limit_one(req)
-        flags |= extra
+        # clamp then slew (limit_one, inlined for the per-tick path)
+        flags = extra
+        if req < self._lo:
+            req = self._lo
+            flags |= _CLAMPED
+            self.n["clamped"] += 1
+        elif req > self._hi:
+            req = self._hi
+            flags |= _CLAMPED
+            self.n["clamped"] += 1
+        s = self._slew
+        target = req << 16
+        if s != SLEW_UNLIMITED and abs(target - self._pos_q16) > s:
+            pos = self._pos_q16 + s if target > self._pos_q16 else self._pos_q16 - s
+            flags |= _SLEW
+            self.n["slew_limited"] += 1
+            self._pos_q16 = pos
+            code = (pos + 0x8000) >> 16
+        else:
+            self._pos_q16 = target
+            code = req
+        self.code = code
         adc, sat = self.twin.step(code)
         if sat:
             flags |= _SAT
             self.n["saturated"] += 1
-        if flags & _CLAMPED:
-            self.n["clamped"] += 1
-        if flags & _SLEW:
-            self.n["slew_limited"] += 1
         t = self.tick
         self.tick = t + 1
         self._servo_tick = t
-        truth = float(np.float32(self.twin.true_position_um)) if self._truth_on else math.nan
-        return Sample(t, int(adc), code, flags, truth)
+        if self._truth_on:
+            return (t, adc, code, flags, _f32_round(self.twin.true_position_um))  # type: ignore[return-value]
+        return (t, adc, code, flags, _NAN)  # type: ignore[return-value]
 
     def servo_end(self, now_s: float) -> State:
         self._guard(now_s, State.SERVO)

@@ -98,9 +98,10 @@ class FramedDevice:
         box.clear()
 
     def _sample(self, s: Sample) -> bytes:
+        tick, adc, applied, flags, truth = s
         if self.core._truth_on:
-            return _SAMPLE_T(s.tick & 0xFFFFFFFF, s.adc, s.applied, s.flags, s.truth_um)
-        return _SAMPLE(s.tick & 0xFFFFFFFF, s.adc, s.applied, s.flags)
+            return _SAMPLE_T(tick & 0xFFFFFFFF, adc, applied, flags, truth)
+        return _SAMPLE(tick & 0xFFFFFFFF, adc, applied, flags)
 
     def _block(self, b: BlockOut) -> bytes:
         return m.encode_block(b.block_id, b.first_tick, b.fifo_level, b.flags_or,

@@ -196,6 +196,8 @@ def fault_error(fault: int, context: str) -> FaultError:
                       "Call clear_fault() and configure/arm again.", code=int(f), name=f.name)
 
 
+_new_tuple = tuple.__new__    # builds a NamedTuple without its Python-level __new__ (per-tick path)
+
 # ---------------------------------------------------------------------- the bridge
 _OPEN, _CONFIGURED, _ARMED, _SERVO, _CLOSED = "open", "configured", "armed", "servo", "closed"
 
@@ -421,8 +423,10 @@ class Bridge:
         self._tick = tick
         if self._truth:
             self._last_true = truth
-            return ServoSample(tick, self._um0 + adc * self._umlsb, self._v0 + applied * self._vlsb, flags, truth)
-        return ServoSample(tick, self._um0 + adc * self._umlsb, self._v0 + applied * self._vlsb, flags, None)
+        else:
+            truth = None
+        return _new_tuple(ServoSample, (tick, self._um0 + adc * self._umlsb, self._v0 + applied * self._vlsb,
+                                        flags, truth))
 
     def _sample(self, s: tuple[int, int, int, int, float]) -> ServoSample:
         tick, adc, applied, flags, truth = s

@@ -57,6 +57,7 @@ class DirectLink:
         self.device = device
         self.core = device.core
         self._DeviceError = DeviceError
+        self._wd_s = 0.0
 
     def _err(self, e: Any, what: str) -> Exception:
         c = self.core
@@ -78,7 +79,9 @@ class DirectLink:
         return self._call("handshake", self.core.hello, PROTOCOL_VERSION)
 
     def configure(self, c: WireConfig) -> WireConfig:
-        return self._call("configure", self.core.configure, c)
+        applied = self._call("configure", self.core.configure, c)
+        self._wd_s = applied.watchdog_us * 1e-6
+        return applied
 
     def arm(self) -> int:
         return int(self._call("arm", self.core.arm))
@@ -109,8 +112,10 @@ class DirectLink:
     def servo_out(self, tick: int, code: int) -> tuple[int, int, int, int, float]:
         c = self.core
         now = _mono()
+        if now - c.last_rx_s > self._wd_s:
+            c.check_watchdog(now)          # expired: faults, and servo_out then refuses
+        c.last_rx_s = now                  # feeds the watchdog, as a valid frame would
         try:
-            c.touch(now)
             s = c.servo_out(tick, code, now)
         except self._DeviceError as e:
             raise self._err(e, "servo_step") from None

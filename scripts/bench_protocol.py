@@ -1,0 +1,126 @@
+#!/usr/bin/env python3
+"""Protocol + HAL overhead in process, per servo tick, beside the twin's own physics step.
+
+    PYTHONPATH=. python scripts/bench_protocol.py [--ticks 20000]
+
+Prints, measured in the same process one after the other:
+
+* twin.step alone (the physics every backend pays);
+* servo_step through twin:// (firmware state machine, no framing) and through twin+framed://
+  (COBS/CRC framing both ways, the firmware's byte layer, the host decoder);
+* the overhead = backend − twin.step, per tick (goal: ≤ 10 µs for twin://);
+* the codec alone: encode + decode of one SERVO_OUT and one SAMPLE frame;
+* open-loop stream throughput (samples/s) for both.
+
+Nothing is asserted; on a shared machine the figures move from run to run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import sys
+import time
+
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+
+import numpy as np  # noqa: E402
+
+from firmware_sim.firmware.wrap import TwinAdapter  # noqa: E402
+from firmware_sim.twin import load_twin_params  # noqa: E402
+from piezo_hil.hal import BridgeConfig, open_bridge  # noqa: E402
+from piezo_hil.protocol import messages as m  # noqa: E402
+from piezo_hil.protocol.framing import FrameDecoder, encode_frame  # noqa: E402
+from piezo_hil.protocol.messages import Msg  # noqa: E402
+
+RATE = 50_000
+
+
+def per_tick_us(fn, n: int, repeats: int = 5) -> float:
+    """Best-of-``repeats`` mean µs per call of ``fn(n)`` (the best run is the least disturbed)."""
+    runs = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn(n)
+        runs.append((time.perf_counter() - t0) / n * 1e6)
+    return min(runs)
+
+
+def twin_alone(n: int, truth: bool) -> float:
+    tw = TwinAdapter(load_twin_params("p753_e501"), RATE, 0)
+    code = 12288 + 8192
+
+    def run(k: int) -> None:
+        step = tw.step
+        for _ in range(k):
+            step(code)
+            if truth:
+                tw.true_position_um
+    return per_tick_us(run, n)
+
+
+def servo(url: str, n: int, truth: bool) -> float:
+    b = open_bridge(url)
+    b.configure(BridgeConfig(sample_rate_hz=RATE, report_truth=truth, watchdog_s=10.0))
+    b.arm()
+    b.servo_begin()
+
+    def run(k: int) -> None:
+        step = b.servo_step
+        for _ in range(k):
+            step(2.0)
+    us = per_tick_us(run, n)
+    b.servo_end()
+    b.close()
+    return us
+
+
+def stream_rate(url: str, n: int) -> float:
+    b = open_bridge(url)
+    b.configure(BridgeConfig(sample_rate_hz=RATE, watchdog_s=10.0))
+    b.arm()
+    u = 3.0 + 2.0 * np.sin(np.linspace(0, 20 * np.pi, n))
+    t0 = time.perf_counter()
+    b.stream(u)
+    dt = time.perf_counter() - t0
+    b.close()
+    return n / dt
+
+
+def codec_us(n: int) -> float:
+    dec = FrameDecoder()
+    pack_out, pack_s = m.SERVO_OUT.pack, m.SAMPLE.pack
+
+    def run(k: int) -> None:
+        for i in range(k):
+            f1 = encode_frame(Msg.SERVO_OUT, i & 0xFF, pack_out(i, 20000))
+            dec.feed(f1)
+            f2 = encode_frame(Msg.SAMPLE, i & 0xFF, pack_s(i + 1, 33000, 20000, 0))
+            dec.feed(f2)
+    return per_tick_us(run, n)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--ticks", type=int, default=20_000)
+    a = ap.parse_args()
+    n = a.ticks
+    print(f"per servo tick, best of 5 runs of {n} ticks at {RATE} Hz (lockstep), µs")
+    for truth in (False, True):
+        base = twin_alone(n, truth)
+        d = servo("twin://", n, truth)
+        f = servo("twin+framed://", n, truth)
+        label = "with true position" if truth else "sensor only"
+        print(f"  [{label}]")
+        print(f"    twin.step alone           {base:7.2f}")
+        print(f"    twin://        servo_step {d:7.2f}   overhead {d - base:6.2f}")
+        print(f"    twin+framed:// servo_step {f:7.2f}   overhead {f - base:6.2f}")
+    print(f"  codec alone (encode+decode SERVO_OUT and SAMPLE): {codec_us(n):.2f} µs")
+    for url in ("twin://", "twin+framed://"):
+        rates = [stream_rate(url, 100_000) for _ in range(3)]
+        print(f"  stream {url:15s} {statistics.median(rates) / 1e3:8.1f} k samples/s (100k samples, median of 3)")
+
+
+if __name__ == "__main__":
+    main()
