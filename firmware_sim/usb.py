@@ -14,9 +14,11 @@ The emulated board (what a microcontroller firmware would enumerate as):
 * strings: 1 manufacturer, 2 product, 3 serial number, 4 interface name; LANGID 0x0409.
 
 Bytes written to OUT go to ``device.receive``; what the device answers waits in the IN FIFO
-until the host reads it. There is no thread: the device is polled on every backend call, and
-a ``bulk_read`` with nothing to give waits (sleeping, not spinning) until the device's next
-poll is due or the timeout passes. ``SET_CONFIGURATION`` starts a new session (the device is
+until the host reads it. The backend has no thread of its own: the device is polled on every backend call, and a
+``bulk_read`` with nothing to give waits on a condition (sleeping, not spinning) until the
+device's next poll is due, a ``bulk_write`` from another thread queues an answer, or the
+timeout passes; a host that keeps one bulk IN read pending (as ``UsbTransport`` does, from its
+reader thread) therefore also paces a real-time device. ``SET_CONFIGURATION`` starts a new session (the device is
 told ``link_lost`` first, as a bus reset would), and ``unplug()`` makes every later call fail
 with ``LIBUSB_ERROR_NO_DEVICE`` as a pulled cable does.
 """
@@ -180,6 +182,7 @@ class EmulatedUsbBackend(usb.backend.IBackend):
         self._strings = {1: manufacturer, 2: product, 3: serial_number, 4: "bridge bulk stream"}
         self._dev_id = object()  # what enumerate_devices yields
         self._lock = threading.RLock()
+        self._data_ready = threading.Condition(self._lock)  # a waiting bulk_read wakes on new IN data
         self._in_fifo = bytearray()
         self._configuration = 0
         self._handle: _Handle | None = None
@@ -199,6 +202,7 @@ class EmulatedUsbBackend(usb.backend.IBackend):
                 self._plugged = False
                 self.device.link_lost(time.monotonic())
                 self._in_fifo.clear()
+                self._data_ready.notify_all()
 
     def plug(self) -> None:
         """Plug the cable back in (the host must find and open the device again)."""
@@ -214,6 +218,7 @@ class EmulatedUsbBackend(usb.backend.IBackend):
 
     def _push(self, data: bytes) -> None:
         if data:
+            self._data_ready.notify_all()
             self._in_fifo += data
             if len(self._in_fifo) > _MAX_IN_FIFO:
                 drop = len(self._in_fifo) - _MAX_IN_FIFO
@@ -358,11 +363,10 @@ class EmulatedUsbBackend(usb.backend.IBackend):
 
     def bulk_read(self, dev_handle: _Handle, ep: int, intf: int, buff: array.array, timeout: int) -> int:
         # timeout in ms; 0 means "no time limit" in libusb
-        start = time.monotonic()
-        deadline = math.inf if timeout == 0 else start + timeout / 1000.0
+        deadline = math.inf if timeout == 0 else time.monotonic() + timeout / 1000.0
         size = len(buff) * buff.itemsize
-        while True:
-            with self._lock:
+        with self._lock:
+            while True:
                 self._ready_for_io(dev_handle, ep, EP_IN)
                 now = time.monotonic()
                 self._service(now)
@@ -372,14 +376,11 @@ class EmulatedUsbBackend(usb.backend.IBackend):
                     del self._in_fifo[:n]
                     self.bulk_in_bytes += n
                     return n
+                if now >= deadline:
+                    raise usb.core.USBTimeoutError("Operation timed out", _LIBUSB_ERROR_TIMEOUT, errno.ETIMEDOUT)
                 wake = min(deadline, self._next_poll_s)
-            if now >= deadline:
-                raise usb.core.USBTimeoutError("Operation timed out", _LIBUSB_ERROR_TIMEOUT, errno.ETIMEDOUT)
-            if math.isinf(wake):
-                # a lockstep device with nothing to say stays silent; a real bus would wait forever
-                raise usb.core.USBTimeoutError("Operation timed out (no time limit, device silent)",
-                                               _LIBUSB_ERROR_TIMEOUT, errno.ETIMEDOUT)
-            time.sleep(max(0.0, wake - time.monotonic()))
+                # sleep until the device's next poll, the deadline, or new data from bulk_write
+                self._data_ready.wait(None if math.isinf(wake) else max(0.0, wake - now))
 
     def intr_write(self, dev_handle: _Handle, ep: int, intf: int, data: array.array, timeout: int) -> int:
         raise _usb_error("The board has no interrupt endpoints", _LIBUSB_ERROR_PIPE, errno.EPIPE)

@@ -80,7 +80,7 @@ def _read_n(t: TransportBase, n: int, timeout_s: float = 2.0) -> bytes:
     return got
 
 
-def raw_round_trips(t: TransportBase, seconds: float, warmup: int = 200) -> Figures:
+def raw_round_trips(t: TransportBase, seconds: float, warmup: int = 200) -> Figures:  # noqa: D401
     """16-byte request/response round trips for ``seconds``."""
     for _ in range(warmup):
         t.write(RAW_FRAME)
@@ -236,6 +236,132 @@ def bench_raw_paced(seconds: float, names: tuple[str, ...]) -> dict[str, float]:
     return out
 
 
+# ------------------------------------------------------------------------------------ servo
+SERVO_RATE_LOCKSTEP_HZ = 20_000  # the device's virtual sample rate in lockstep (it does not pace)
+
+
+def _servo_config(rate_hz: int) -> object:
+    from piezo_hil.hal import BridgeConfig
+
+    # watchdog long enough for a stalled host to be a deadline fault, not a watchdog one
+    return BridgeConfig(sample_rate_hz=rate_hz, u_min_v=-2.0, u_max_v=10.0, watchdog_s=2.0, safe_v=0.0,
+                        safe_ramp_s=0.01, max_deadline_misses=65535, report_truth=False)
+
+
+@contextmanager
+def servo_bridge(name: str, realtime: bool, seed: int = 1, rt_priority: int | None = None) -> Iterator[object]:
+    """An open Bridge to the emulated firmware over the named transport."""
+    from piezo_hil.hal import open_bridge
+
+    rt = "1" if realtime else "0"
+    if name == "in-process":
+        # twin:// is lockstep only; its framed twin (same firmware, in-process loop transport) paces
+        url = f"twin+framed://?seed={seed}&realtime=1" if realtime else f"twin://?seed={seed}"
+        b = open_bridge(url)
+        try:
+            yield b
+        finally:
+            b.close()
+    elif name in ("pty", "socket"):
+        serve = serve_pty if name == "pty" else serve_tcp
+        with serve(seed=seed, realtime=realtime, rt_priority=rt_priority) as srv:
+            b = open_bridge(srv.url)
+            try:
+                yield b
+            finally:
+                b.close()
+    elif name == "usb-emulated":
+        b = open_bridge(f"usb://1209:0001?emulated=1&seed={seed}&realtime={rt}")
+        try:
+            yield b
+        finally:
+            b.close()
+    else:
+        raise ValueError(name)
+
+
+def _servo_loop(b: object, seconds: float, max_ticks: int | None = None) -> tuple[Figures, int, int]:
+    """Run a proportional servo for ``seconds``; returns (figures, ticks, misses seen in flags)."""
+    from piezo_hil.protocol.messages import SampleFlag
+
+    missed_flag = int(SampleFlag.MISSED)
+    s = b.servo_begin()  # type: ignore[attr-defined]
+    lat: list[float] = []
+    misses = 0
+    y_ref = 3.0
+    clock = time.perf_counter
+    start = clock()
+    end = start + seconds
+    now = start
+    n = 0
+    while now < end and (max_ticks is None or n < max_ticks):
+        u = 2.5 + 0.3 * (y_ref - s.y_um)  # a plant-dependent answer (a P controller)
+        t0 = clock()
+        s = b.servo_step(u)  # type: ignore[attr-defined]
+        now = clock()
+        lat.append(now - t0)
+        if s.flags & missed_flag:
+            misses += 1
+        n += 1
+    b.servo_end()  # type: ignore[attr-defined]
+    return Figures(n, now - start, lat), n, misses
+
+
+def bench_servo_lockstep(seconds: float, raw: dict[str, Figures]) -> dict[str, Figures]:
+    print(f"\nSERVO, lockstep (virtual time at {SERVO_RATE_LOCKSTEP_HZ} Hz): closed-loop servo_step round trips, "
+          f"{seconds:g} s each, beside the raw rate of the same link")
+    out: dict[str, Figures] = {}
+    for name in TRANSPORTS:
+        with servo_bridge(name, realtime=False) as b:
+            b.configure(_servo_config(SERVO_RATE_LOCKSTEP_HZ))  # type: ignore[attr-defined]
+            b.arm()  # type: ignore[attr-defined]
+            _servo_loop(b, 0.2)  # warm up
+            fig, _, _ = _servo_loop(b, seconds)
+            b.disarm()  # type: ignore[attr-defined]
+        out[name] = fig
+        ratio = fig.rate_hz / raw[name].rate_hz if name in raw else math.nan
+        per_tick_us = 1e6 / fig.rate_hz
+        extra = ""
+        if name == "in-process":
+            extra = f"  = {per_tick_us:.1f} µs per tick (protocol + HAL + twin physics)"
+        print(f"  {name:13s} {fig.row()}  {100 * ratio:5.1f} % of raw{extra}", flush=True)
+    return out
+
+
+def servo_realtime(name: str, rate_hz: int, seconds: float, rt_priority: int | None = None) -> PacedResult:
+    """Run the servo in real-time mode at ``rate_hz`` for ``seconds``; misses from the firmware's counter."""
+    with servo_bridge(name, realtime=True, rt_priority=rt_priority) as b:
+        b.configure(_servo_config(rate_hz))  # type: ignore[attr-defined]
+        b.arm()  # type: ignore[attr-defined]
+        st0 = b.status()  # type: ignore[attr-defined]
+        fig, n, _ = _servo_loop(b, seconds)
+        st1 = b.status()  # type: ignore[attr-defined]
+        b.disarm()  # type: ignore[attr-defined]
+    misses = st1.deadline_misses - st0.deadline_misses
+    ticks = max(n, (st1.tick - st0.tick) & 0xFFFFFFFF)
+    return PacedResult(rate_hz, ticks, misses, fig.lat_s)
+
+
+def bench_servo_realtime(seconds: float, rate_hz: int, rt_priority: int | None) -> None:
+    print(f"\nSERVO, real-time (wall-clock ticks at {rate_hz} Hz), {seconds:g} s each: answered ticks per second, "
+          "servo_step duration (mostly the wait for the next tick), deadline misses")
+    for name in TRANSPORTS:
+        res = servo_realtime(name, rate_hz, seconds, rt_priority)
+        fig = Figures(len(res.lat_s), seconds, res.lat_s)
+        print(f"  {name:13s} {fig.row()}  misses {res.misses}/{res.ticks} ({100 * res.miss_fraction:.3f} %)",
+              flush=True)
+
+
+def bench_servo_search(seconds: float, names: tuple[str, ...], rt_priority: int | None) -> dict[str, float]:
+    print(f"\nSERVO real-time search: highest rate running {seconds:g} s with deadline misses < "
+          f"{100 * MISS_LIMIT:g} % (firmware's counter)")
+    out: dict[str, float] = {}
+    for name in names:
+        out[name] = search_rate(lambda rate, name=name: servo_realtime(name, rate, seconds, rt_priority), name)
+        print(f"  {name:13s} highest servo rate with < 0.1 % misses: {out[name]:.0f} Hz", flush=True)
+    return out
+
+
 def _bridge_available() -> Callable[..., object] | None:
     try:
         from piezo_hil.hal import open_bridge  # type: ignore[attr-defined]
@@ -250,18 +376,33 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--raw-only", action="store_true", help="only the raw link baseline")
     ap.add_argument("--quick", action="store_true", help="1 s runs and 2 s real-time search steps")
     ap.add_argument("--search-seconds", type=float, default=10.0, help="length of each real-time search run (s)")
+    ap.add_argument("--no-search", action="store_true", help="skip the rate searches")
+    ap.add_argument("--rt-rate", type=int, default=2000, help="servo rate of the real-time comparison (Hz)")
+    ap.add_argument("--rt", type=int, default=None, metavar="PRIO",
+                    help="run the host loop and the servers under SCHED_FIFO PRIO, as a real-time bench would "
+                         "(needs root or CAP_SYS_NICE)")
     args = ap.parse_args(argv)
     seconds = 1.0 if args.quick else args.seconds
     print(f"bench_bridge on {platform.node()} ({os.cpu_count()} cores, Python {platform.python_version()}), "
           f"load average {os.getloadavg()[0]:.2f}: figures are noisy when the machine is shared")
-    raw = bench_raw(seconds)
+    if args.rt is not None:
+        from firmware_sim.__main__ import set_realtime_priority
+
+        why = set_realtime_priority(args.rt)
+        print(f"host loop under SCHED_FIFO {args.rt}" + (f": FAILED ({why})" if why else "; servers too"))
     search_s = 2.0 if args.quick else args.search_seconds
-    raw_ceiling = bench_raw_paced(search_s, ("pty", "socket"))
+    raw = bench_raw(seconds)
+    if not args.no_search:
+        bench_raw_paced(search_s, ("pty", "socket"))
     if args.raw_only:
         return 0
     if _bridge_available() is None:
         print("\nSERVO: the Bridge (piezo_hil.hal.open_bridge) is not available in this tree; raw baseline only")
         return 0
+    bench_servo_lockstep(seconds, raw)
+    bench_servo_realtime(seconds, args.rt_rate, args.rt)
+    if not args.no_search:
+        bench_servo_search(search_s, ("pty", "socket"), args.rt)
     return 0
 
 

@@ -13,7 +13,8 @@ A ``backend`` argument (any pyusb backend object) overrides the default one; wit
 pyusb looks for libusb (Debian: ``libusb-1.0-0``; see docs/usb-and-serial-setup.md).
 
 The bridge stream is COBS-framed, so the byte stream needs no USB transfer boundaries: a write is
-one bulk OUT transfer, a read returns what one bulk IN transfer delivered.
+one bulk OUT transfer; a reader thread keeps a bulk IN transfer pending and ``read`` returns
+what has arrived.
 """
 
 from __future__ import annotations
@@ -21,6 +22,7 @@ from __future__ import annotations
 import array
 import errno
 import math
+import threading
 from dataclasses import dataclass
 from urllib.parse import parse_qsl, urlsplit
 
@@ -37,6 +39,7 @@ DEFAULT_PID = 0x0001
 _VENDOR_CLASS = 0xFF
 _READ_SIZE = 16384  # a multiple of every bulk max-packet size (64, 512, 1024)
 _WRITE_TIMEOUT_MS = 2000
+_READER_TIMEOUT_MS = 50  # the reader thread's bulk IN timeout: how soon it sees close()
 _LIBUSB_ERROR_NO_DEVICE = -4
 _QUERY_KEYS = ("serial", "emulated", "twin", "seed", "realtime", "device")
 
@@ -186,7 +189,12 @@ class UsbTransport(TransportBase):
             elif exc.errno == errno.EBUSY:
                 hint = " (the board is held by another program)"
             raise BridgeConnectionError(f"cannot open {url}: {exc}{hint}") from exc
-        self._buf = array.array("B", bytes(_READ_SIZE))
+        self._rx = bytearray()
+        self._rx_error: usb.core.USBError | None = None
+        self._rx_ready = threading.Condition()
+        self._stopping = False
+        self._reader = threading.Thread(target=self._read_loop, name=f"usb-in {url}", daemon=True)
+        self._reader.start()
 
     def _setup(self) -> None:
         dev = self._dev
@@ -242,20 +250,50 @@ class UsbTransport(TransportBase):
         if n != len(data):
             raise self._lost("write", f"short bulk OUT transfer: {n} of {len(data)} bytes")
 
+    def _read_loop(self) -> None:
+        """Keep one bulk IN read pending, as a USB host should: what arrives waits in ``_rx``.
+
+        libusb has no zero-timeout read (0 ms means "forever"), so without this thread
+        ``read(0.0)`` would cost a millisecond; with it, ``read`` waits on a condition with an
+        exact timeout. The thread ends on close or on the first transfer error.
+        """
+        buf = array.array("B", bytes(_READ_SIZE))
+        while not self._stopping:
+            try:
+                n = self._dev.read(self._ep_in, buf, _READER_TIMEOUT_MS)
+            except usb.core.USBTimeoutError:
+                continue
+            except usb.core.USBError as exc:
+                with self._rx_ready:
+                    if not self._stopping:
+                        self._rx_error = exc
+                    self._rx_ready.notify_all()
+                return
+            if n:
+                with self._rx_ready:
+                    self._rx += buf[:n].tobytes()
+                    self._rx_ready.notify_all()
+
     def _read(self, timeout_s: float) -> bytes:
-        # libusb reads 0 ms as "wait forever": never pass 0
-        timeout_ms = max(1, int(math.ceil(timeout_s * 1000.0)))
-        try:
-            n = self._dev.read(self._ep_in, self._buf, timeout_ms)
-        except usb.core.USBTimeoutError:
-            return b""
-        except usb.core.USBError as exc:
+        with self._rx_ready:
+            if not self._rx and self._rx_error is None and timeout_s > 0:
+                self._rx_ready.wait(timeout_s)
+            if self._rx:
+                data = bytes(self._rx)
+                self._rx.clear()
+                return data
+            exc = self._rx_error
+        if exc is not None:
             if self._is_gone(exc):
                 raise self._lost("read", f"USB device disconnected ({exc})") from exc
             raise self._lost("read", f"bulk IN failed: {exc}") from exc
-        return self._buf[:n].tobytes()
+        return b""
 
     def _close(self) -> None:
+        self._stopping = True
+        reader = getattr(self, "_reader", None)
+        if reader is not None and reader is not threading.current_thread():
+            reader.join(timeout=2 * _READER_TIMEOUT_MS / 1000.0)
         try:
             usb.util.release_interface(self._dev, self._intf)
         except (usb.core.USBError, AttributeError):
