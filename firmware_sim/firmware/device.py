@@ -13,7 +13,7 @@ import numpy as np
 
 from piezo_hil.protocol import messages as m
 from piezo_hil.protocol.framing import FrameDecoder, encode_frame
-from piezo_hil.protocol.messages import Err, Msg
+from piezo_hil.protocol.messages import Err, Fault, Msg
 
 from .core import BlockOut, BridgeFirmware, DeviceError, Sample
 
@@ -45,10 +45,10 @@ class FramedDevice:
             try:
                 out.append(self._handle(fr.msg_type, fr.seq, fr.payload, now_s))
             except DeviceError as e:
-                core.last_error = e.code
-                core.n["errors_replied"] += 1
-                out.append(encode_frame(Msg.ERROR, fr.seq, m.ERROR.pack(
-                    int(e.code), fr.msg_type, int(core.state), int(core.fault), e.detail & 0xFFFF)))
+                out.append(self._error(fr.seq, fr.msg_type, e.code, e.detail))
+            except Exception:        # a firmware bug must not take the device down: go safe
+                core.go_fault(Fault.INTERNAL, fr.msg_type, now_s)
+                out.append(self._error(fr.seq, fr.msg_type, Err.FAULTED, int(Fault.INTERNAL)))
         self._sync_bad()
         self._drain(out)
         return b"".join(out)
@@ -68,6 +68,13 @@ class FramedDevice:
         self.decoder.reset()
 
     # ---------------------------------------------------------------- internals
+    def _error(self, seq: int, req_type: int, code: Err, detail: int) -> bytes:
+        core = self.core
+        core.last_error = code
+        core.n["errors_replied"] += 1
+        return encode_frame(Msg.ERROR, seq, m.ERROR.pack(int(code), req_type, int(core.state),
+                                                         int(core.fault), detail & 0xFFFF))
+
     def _sync_bad(self) -> None:
         c = self.decoder.counts
         if c.bad != self._seen_bad:

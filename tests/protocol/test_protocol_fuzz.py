@@ -139,3 +139,22 @@ def test_host_decoder_in_random_chunks_resynchronises() -> None:
     expected = [FrameDecoder().feed(f)[0] for f in frames]
     assert [f for f in got if f.msg_type == Msg.PONG] == expected
     assert dec.counts.bad == sum(_segments(g) for g in garbage)
+
+
+def test_firmware_bug_goes_safe_instead_of_crashing() -> None:
+    dev = make_device(seed=0)
+    _hello(dev)
+    cfg = m.WireConfig(20000, 4096, 53248, m.SLEW_UNLIMITED, 1_000_000, 12288, 1000, 10, 0)
+    _replies(dev, encode_frame(Msg.CONFIGURE, 1, m.encode_config(cfg)))
+    _replies(dev, encode_frame(Msg.ARM, 2))
+
+    def broken(*a: object) -> None:
+        raise ZeroDivisionError("simulated firmware bug")
+
+    dev.core.stream = broken  # type: ignore[method-assign]
+    got = _replies(dev, encode_frame(Msg.STREAM, 3, m.encode_stream(0, b"\x00\x30", 1)))
+    err = [g for g in got if g.msg_type == Msg.ERROR][0]
+    code, req, state, fault, detail = m.ERROR.unpack(err.payload)
+    assert (code, req, state, fault) == (Err.FAULTED, Msg.STREAM, 5, 4)
+    assert any(g.msg_type == Msg.FAULT for g in got)
+    assert dev.core.code == 12288                       # ramped to the safe code
