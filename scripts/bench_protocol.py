@@ -88,6 +88,41 @@ def stream_rate(url: str, n: int) -> float:
     return n / dt
 
 
+class NullTwin:
+    """A plant that costs nothing: isolates the protocol + HAL cost per tick."""
+
+    true_position_um = 1.0
+
+    def step(self, code: int) -> tuple[int, bool]:
+        return 33000, False
+
+    def run_block(self, codes: np.ndarray) -> object:
+        n = len(codes)
+        return type("B", (), {"adc_codes": np.full(n, 33000), "saturated": np.zeros(n, bool),
+                              "true_um": np.ones(n)})()
+
+
+def null_servo(framed: bool, n: int, truth: bool) -> float:
+    from firmware_sim.firmware import BridgeFirmware, FramedDevice, board_for_twin
+    from piezo_hil.hal.base import Bridge
+    from piezo_hil.hal.framed import FramedLink
+    from piezo_hil.hal.loop import LoopTransport
+    from piezo_hil.hal.twin import DirectLink
+    dev = FramedDevice(BridgeFirmware(board_for_twin(load_twin_params("p753_e501"), 0), lambda r: NullTwin()))
+    b = Bridge(FramedLink(LoopTransport(dev)) if framed else DirectLink(dev), "null")
+    b.configure(BridgeConfig(sample_rate_hz=RATE, report_truth=truth, watchdog_s=10.0))
+    b.arm()
+    b.servo_begin()
+
+    def run(k: int) -> None:
+        step = b.servo_step
+        for _ in range(k):
+            step(2.0)
+    us = per_tick_us(run, n)
+    b.close()
+    return us
+
+
 def codec_us(n: int) -> float:
     dec = FrameDecoder()
     pack_out, pack_s = m.SERVO_OUT.pack, m.SAMPLE.pack
@@ -116,6 +151,11 @@ def main() -> None:
         print(f"    twin.step alone           {base:7.2f}")
         print(f"    twin://        servo_step {d:7.2f}   overhead {d - base:6.2f}")
         print(f"    twin+framed:// servo_step {f:7.2f}   overhead {f - base:6.2f}")
+    for truth in (False, True):
+        d = null_servo(False, n, truth)
+        f = null_servo(True, n, truth)
+        print(f"  with a no-cost plant ({'with' if truth else 'without'} true position): protocol + HAL per tick: "
+              f"twin:// {d:.2f} µs, twin+framed:// {f:.2f} µs")
     print(f"  codec alone (encode+decode SERVO_OUT and SAMPLE): {codec_us(n):.2f} µs")
     for url in ("twin://", "twin+framed://"):
         rates = [stream_rate(url, 100_000) for _ in range(3)]

@@ -22,15 +22,23 @@ MAX_PACKET = MAX_PAYLOAD + OVERHEAD
 # COBS adds one byte per 254 bytes (and one at the start); plus the delimiter.
 MAX_ENCODED = MAX_PACKET + MAX_PACKET // 254 + 2
 
-_pack_header = HEADER.pack_into
+_pack_header = HEADER.pack
+_pack_crc = CRC.pack
 _unpack_header = HEADER.unpack_from
+_unpack_crc = CRC.unpack_from
 _crc32 = zlib.crc32
+
+
+_BYTE = [bytes((i,)) for i in range(256)]
 
 
 def cobs_encode(data: bytes) -> bytes:
     """Consistent-overhead byte stuffing (canonical form: no trailing 0x01 after a full group)."""
-    out = bytearray()
     parts = bytes(data).split(b"\x00")
+    if len(data) < 254:
+        # no part can reach a full 254-byte group: each is (length + 1) then its bytes
+        return b"".join([_BYTE[len(p) + 1] + p for p in parts])
+    out = bytearray()
     last = len(parts) - 1
     for i, part in enumerate(parts):
         n = len(part)
@@ -48,13 +56,24 @@ def cobs_encode(data: bytes) -> bytes:
 
 def cobs_decode(enc: bytes) -> bytes:
     """Inverse of :func:`cobs_encode`. Raises ValueError on a zero byte or a truncated group."""
+    n = len(enc)
+    if b"\x00" in enc:
+        raise ValueError("COBS frame contains a 0x00 byte")
+    if b"\xff" not in enc:
+        # no full groups: every group but the last ends in an implied zero
+        groups = []
+        i = 0
+        while i < n:
+            end = i + enc[i]
+            if end > n:
+                raise ValueError(f"COBS group at offset {i} needs {enc[i] - 1} bytes, frame has {n - i - 1}")
+            groups.append(enc[i + 1:end])
+            i = end
+        return b"\x00".join(groups)
     out = bytearray()
     i = 0
-    n = len(enc)
     while i < n:
         c = enc[i]
-        if c == 0:
-            raise ValueError("COBS group code 0x00 inside a frame")
         end = i + c
         if end > n:
             raise ValueError(f"COBS group at offset {i} needs {c - 1} bytes, frame has {n - i - 1}")
@@ -70,8 +89,8 @@ def encode_packet(msg_type: int, seq: int, payload: bytes = b"") -> bytes:
     n = len(payload)
     if n > MAX_PAYLOAD:
         raise ValueError(f"payload of {n} bytes exceeds MAX_PAYLOAD={MAX_PAYLOAD}")
-    body = HEADER.pack(msg_type, seq & 0xFF, n) + payload
-    return body + CRC.pack(_crc32(body))
+    body = _pack_header(msg_type, seq & 0xFF, n) + payload
+    return body + _pack_crc(_crc32(body))
 
 
 def encode_frame(msg_type: int, seq: int, payload: bytes = b"") -> bytes:
@@ -103,10 +122,12 @@ def decode_packet(packet: bytes) -> Frame:
     msg_type, seq, length = _unpack_header(packet, 0)
     if length != n - OVERHEAD or length > MAX_PAYLOAD:
         raise ValueError(BAD_LENGTH)
-    (crc,) = CRC.unpack_from(packet, n - 4)
-    if crc != _crc32(packet[:n - 4]):
+    if _unpack_crc(packet, n - 4)[0] != _crc32(memoryview(packet)[:n - 4]):
         raise ValueError(BAD_CRC)
-    return Frame(msg_type, seq, packet[HEADER_SIZE:n - 4])
+    return _new_tuple(Frame, (msg_type, seq, packet[HEADER_SIZE:n - 4]))
+
+
+_new_tuple = tuple.__new__
 
 
 @dataclass
