@@ -46,7 +46,6 @@ _SLEW = int(SampleFlag.SLEW_LIMITED)
 _SAT = int(SampleFlag.SATURATED)
 _MISSED = int(SampleFlag.MISSED)
 _UNDERRUN = int(SampleFlag.UNDERRUN)
-_RAMP = int(SampleFlag.SAFE_RAMP)
 _ARMED_STATES = (State.ARMED, State.STREAMING, State.SERVO)
 _S_SERVO = int(State.SERVO)
 _NAN = math.nan
@@ -259,6 +258,7 @@ class BridgeFirmware:
         self._guard(now_s, State.CONFIGURED)
         self.state = State.ARMED
         self.last_rx_s = max(self.last_rx_s, now_s)
+        self._ramp.clear()     # an unfinished ramp stops: the host takes over from here (§8.3)
         self._consec_miss = 0
         self._underrun_open = False
         if self.realtime:

@@ -87,7 +87,7 @@ class SampleFlag(IntFlag):
     SATURATED = 0x04     # the ADC was at an end of its range
     MISSED = 0x08        # servo deadline missed: last output held
     UNDERRUN = 0x10      # streaming FIFO empty: last output held
-    SAFE_RAMP = 0x20     # output under the safety ramp (fault or disarm)
+    # bits 5..7 reserved (0)
 
 
 class Cap(IntFlag):

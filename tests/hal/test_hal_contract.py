@@ -36,17 +36,17 @@ class _Served:
     def __init__(self) -> None:
         self._stack = contextlib.ExitStack()
 
-    def start(self, kind: str) -> Opener:
+    def start(self, kind: str, realtime: bool = False) -> Opener:
         if kind == "usb":
             # the emulated pyusb backend: pyusb drives it as it drives libusb
             from firmware_sim.firmware import make_device
             from firmware_sim.usb import EmulatedUsbBackend
-            backend = EmulatedUsbBackend(make_device(seed=SEED))
+            backend = EmulatedUsbBackend(make_device(seed=SEED, realtime=realtime))
             op = lambda: open_bridge("usb://1209:0001?timeout=5", backend=backend)  # noqa: E731
             op.kill = backend.unplug  # type: ignore[attr-defined]
             return op
         serve = serve_pty if kind == "pty" else serve_tcp
-        srv = self._stack.enter_context(serve(twin="p753_e501", seed=SEED))
+        srv = self._stack.enter_context(serve(twin="p753_e501", seed=SEED, realtime=realtime))
         op = lambda: open_bridge(srv.url + "?timeout=5")  # noqa: E731
         op.kill = srv.kill  # type: ignore[attr-defined]
         return op
@@ -236,13 +236,27 @@ def test_contract_close_and_reopen(opener: Opener) -> None:
 
 
 @pytest.mark.parametrize("kind", ["pty", "socket", "usb"])
-def test_contract_link_loss_mid_run_raises_what_happened(kind: str) -> None:
+def test_contract_realtime_device_then_link_loss(kind: str) -> None:
+    """A wall-clock paced device in another process: servo ticks advance, streams play out
+    whole; then the device dies mid-run and the host says what happened."""
     s = _Served()
     try:
-        op = s.start(kind)
+        op = s.start(kind, realtime=True)
         b = op()
-        b.configure(CFG)
+        assert b.info.realtime
+        b.configure(BridgeConfig(sample_rate_hz=2000, max_deadline_misses=65535, watchdog_s=2.0))
         b.arm()
+        s0 = b.servo_begin()
+        ticks = [s0.tick]
+        for _ in range(150):
+            ticks.append(b.servo_step(2.0).tick)
+        b.servo_end()
+        assert all(b2 > a for a, b2 in zip(ticks, ticks[1:]))       # always a newer sample
+        st = b.status()
+        assert st.fault == Fault.NONE and st.deadline_misses <= ticks[-1] - ticks[0]
+        r = b.stream(np.linspace(0.0, 3.0, 1200))                    # three blocks of at most 512
+        assert len(r.y_um) == 1200 and r.first_tick > ticks[-1]
+        assert b.status().state == 2                                 # ARMED again after the LAST block
         b.servo_begin()
         for _ in range(20):
             b.servo_step(3.0)
