@@ -139,7 +139,7 @@ def bench_raw(seconds: float) -> dict[str, Figures]:
 
 
 _SAMPLE = struct.Struct("<IIQ")
-RATE_LADDER_HZ = (1000, 2000, 3000, 4000, 5000, 6000, 8000, 10000, 12500, 15000, 20000, 25000)
+RATE_LADDER_HZ = (500, 1000, 2000, 3000, 4000, 5000, 6000, 8000, 10000, 12500, 15000, 20000, 25000)
 MISS_LIMIT = 0.001  # deadline misses under 0.1 %
 
 
@@ -223,6 +223,10 @@ def search_rate(run: Callable[[float], PacedResult], label: str, ladder: tuple[i
     return best
 
 
+def _rate_text(rate_hz: float) -> str:
+    return f"{rate_hz:.0f} Hz" if rate_hz > 0 else f"none (below {RATE_LADDER_HZ[0]} Hz)"
+
+
 def bench_raw_paced(seconds: float, names: tuple[str, ...]) -> dict[str, float]:
     print(f"\nRAW real-time ceiling: paced 16-byte samples answered by the host, {seconds:g} s per rate, "
           f"pass = misses < {100 * MISS_LIMIT:g} %")
@@ -232,7 +236,7 @@ def bench_raw_paced(seconds: float, names: tuple[str, ...]) -> dict[str, float]:
             with paced_link(name, rate) as t:
                 return raw_paced(t, rate, seconds)
         out[name] = search_rate(run, name)
-        print(f"  {name:13s} highest raw rate with < 0.1 % misses: {out[name]:.0f} Hz", flush=True)
+        print(f"  {name:13s} highest raw rate with < 0.1 % misses: {_rate_text(out[name])}", flush=True)
     return out
 
 
@@ -307,6 +311,22 @@ def _servo_loop(b: object, seconds: float, max_ticks: int | None = None) -> tupl
     return Figures(n, now - start, lat), n, misses
 
 
+def twin_step_cost_s(n: int = 20000) -> float:
+    """Seconds per ``Twin.step`` (the plant physics alone), measured in this process."""
+    from firmware_sim.twin import Twin
+
+    twin = Twin("p753_e501", sample_rate_hz=SERVO_RATE_LOCKSTEP_HZ, seed=1)
+    code = 1 << 15
+    clock = time.perf_counter
+    best = math.inf
+    for _ in range(3):
+        t0 = clock()
+        for k in range(n):
+            twin.step(code + (k & 255))
+        best = min(best, (clock() - t0) / n)
+    return best
+
+
 def bench_servo_lockstep(seconds: float, raw: dict[str, Figures]) -> dict[str, Figures]:
     print(f"\nSERVO, lockstep (virtual time at {SERVO_RATE_LOCKSTEP_HZ} Hz): closed-loop servo_step round trips, "
           f"{seconds:g} s each, beside the raw rate of the same link")
@@ -323,7 +343,9 @@ def bench_servo_lockstep(seconds: float, raw: dict[str, Figures]) -> dict[str, F
         per_tick_us = 1e6 / fig.rate_hz
         extra = ""
         if name == "in-process":
-            extra = f"  = {per_tick_us:.1f} µs per tick (protocol + HAL + twin physics)"
+            phys_us = twin_step_cost_s() * 1e6
+            extra = (f"  = {per_tick_us:.1f} µs per tick: twin physics {phys_us:.1f} µs + HAL/firmware "
+                     f"overhead {per_tick_us - phys_us:.1f} µs")
         print(f"  {name:13s} {fig.row()}  {100 * ratio:5.1f} % of raw{extra}", flush=True)
     return out
 
@@ -358,7 +380,7 @@ def bench_servo_search(seconds: float, names: tuple[str, ...], rt_priority: int 
     out: dict[str, float] = {}
     for name in names:
         out[name] = search_rate(lambda rate, name=name: servo_realtime(name, rate, seconds, rt_priority), name)
-        print(f"  {name:13s} highest servo rate with < 0.1 % misses: {out[name]:.0f} Hz", flush=True)
+        print(f"  {name:13s} highest servo rate with < 0.1 % misses: {_rate_text(out[name])}", flush=True)
     return out
 
 
