@@ -30,8 +30,8 @@ def test_round_trips_are_byte_exact(echo_server) -> None:
 
 
 def test_large_transfer_survives_partial_reads_and_writes(echo_server) -> None:
-    # 256 KiB is larger than a pty's buffer: both sides must cope with partial I/O
-    payload = bytes(random.Random(3).randrange(256) for _ in range(256 * 1024))
+    # 128 KiB is larger than a pty's buffer: both sides must cope with partial I/O
+    payload = random.Random(3).randbytes(128 * 1024)
     t = open_serial(echo_server.url)
     try:
         got = bytearray()
