@@ -71,6 +71,10 @@ def _cmd_serve(args: argparse.Namespace) -> int:
             serve_tcp(device, port=args.tcp, host=args.host, on_ready=lambda p: print_ready(str(p)))
     except _Stop:
         pass
+    except OSError as exc:
+        where = "a pty" if args.pty else f"{args.host}:{args.tcp}"
+        print(f"firmware_sim serve: cannot serve on {where}: {exc.strerror or exc}", file=sys.stderr, flush=True)
+        return 1
     return 0
 
 

@@ -221,3 +221,15 @@ def test_bridge_layer_url_options_pass_through(tcp_echo, pty_echo) -> None:
             assert read_exactly(t, 3) == b"opt"
         finally:
             t.close()
+
+
+def test_a_taken_tcp_port_is_a_clear_server_error(tcp_echo) -> None:
+    import subprocess
+    import sys
+
+    port = tcp_echo.ready_line
+    proc = subprocess.run([sys.executable, "-m", "firmware_sim", "serve", "--tcp", port, "--echo"],
+                          capture_output=True, text=True, timeout=30,
+                          cwd=os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))))
+    assert proc.returncode == 1
+    assert f"cannot serve on 127.0.0.1:{port}" in proc.stderr and "in use" in proc.stderr

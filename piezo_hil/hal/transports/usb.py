@@ -269,6 +269,12 @@ class UsbTransport(TransportBase):
                         self._rx_error = exc
                     self._rx_ready.notify_all()
                 return
+            except Exception as exc:  # noqa: BLE001 - a backend bug must surface as a lost link, not vanish
+                with self._rx_ready:
+                    if not self._stopping:
+                        self._rx_error = usb.core.USBError(f"reader stopped: {type(exc).__name__}: {exc}", None, None)
+                    self._rx_ready.notify_all()
+                return
             if n:
                 with self._rx_ready:
                     self._rx += buf[:n].tobytes()
