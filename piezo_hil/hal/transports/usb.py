@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import array
 import errno
-import math
 import threading
 from dataclasses import dataclass
 from urllib.parse import parse_qsl, urlsplit
@@ -161,7 +160,8 @@ def open_usb(url: str, backend: object | None = None) -> UsbTransport:
         which = f" with serial {spec.serial!r}" if spec.serial else ""
         raise BridgeConnectionError(
             f"cannot open {url}: no USB device {spec.id_text}{which} found (is the board plugged in "
-            "and powered? `lsusb` lists it)"
+            "and powered? `lsusb` lists it; reading a serial number also needs the udev rule of "
+            "docs/usb-and-serial-setup.md)"
         )
     return UsbTransport(url, dev)
 
