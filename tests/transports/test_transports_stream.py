@@ -30,8 +30,8 @@ def test_round_trips_are_byte_exact(echo_server) -> None:
 
 
 def test_large_transfer_survives_partial_reads_and_writes(echo_server) -> None:
-    # 256 KiB is larger than a pty's buffer: both sides must cope with partial I/O
-    payload = bytes(random.Random(3).randrange(256) for _ in range(256 * 1024))
+    # 128 KiB is larger than a pty's buffer: both sides must cope with partial I/O
+    payload = random.Random(3).randbytes(128 * 1024)
     t = open_serial(echo_server.url)
     try:
         got = bytearray()
@@ -221,3 +221,15 @@ def test_bridge_layer_url_options_pass_through(tcp_echo, pty_echo) -> None:
             assert read_exactly(t, 3) == b"opt"
         finally:
             t.close()
+
+
+def test_a_taken_tcp_port_is_a_clear_server_error(tcp_echo) -> None:
+    import subprocess
+    import sys
+
+    port = tcp_echo.ready_line
+    proc = subprocess.run([sys.executable, "-m", "firmware_sim", "serve", "--tcp", port, "--echo"],
+                          capture_output=True, text=True, timeout=30,
+                          cwd=os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))))
+    assert proc.returncode == 1
+    assert f"cannot serve on 127.0.0.1:{port}" in proc.stderr and "in use" in proc.stderr

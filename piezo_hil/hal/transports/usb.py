@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import array
 import errno
-import math
 import threading
 from dataclasses import dataclass
 from urllib.parse import parse_qsl, urlsplit
@@ -161,7 +160,8 @@ def open_usb(url: str, backend: object | None = None) -> UsbTransport:
         which = f" with serial {spec.serial!r}" if spec.serial else ""
         raise BridgeConnectionError(
             f"cannot open {url}: no USB device {spec.id_text}{which} found (is the board plugged in "
-            "and powered? `lsusb` lists it)"
+            "and powered? `lsusb` lists it; reading a serial number also needs the udev rule of "
+            "docs/usb-and-serial-setup.md)"
         )
     return UsbTransport(url, dev)
 
@@ -267,6 +267,12 @@ class UsbTransport(TransportBase):
                 with self._rx_ready:
                     if not self._stopping:
                         self._rx_error = exc
+                    self._rx_ready.notify_all()
+                return
+            except Exception as exc:  # noqa: BLE001 - a backend bug must surface as a lost link, not vanish
+                with self._rx_ready:
+                    if not self._stopping:
+                        self._rx_error = usb.core.USBError(f"reader stopped: {type(exc).__name__}: {exc}", None, None)
                     self._rx_ready.notify_all()
                 return
             if n:
