@@ -62,13 +62,14 @@ def cobs_decode(enc: bytes) -> bytes:
     if b"\xff" not in enc:
         # no full groups: every group but the last ends in an implied zero
         groups = []
+        add = groups.append
         i = 0
         while i < n:
             end = i + enc[i]
-            if end > n:
-                raise ValueError(f"COBS group at offset {i} needs {enc[i] - 1} bytes, frame has {n - i - 1}")
-            groups.append(enc[i + 1:end])
+            add(enc[i + 1:end])
             i = end
+        if i > n:
+            raise ValueError(f"COBS frame truncated: last group needs {i - n} more bytes")
         return b"\x00".join(groups)
     out = bytearray()
     i = 0
@@ -164,6 +165,18 @@ class FrameDecoder:
         self.last_error = ""
 
     def feed(self, data: bytes) -> list[Frame]:
+        n = len(data)
+        if (n > 1 and data.find(b"\x00") == n - 1 and not self._buf and not self._discarding
+                and n <= MAX_ENCODED + 1):
+            # the usual case: exactly one whole frame
+            try:
+                fr = decode_packet(cobs_decode(data[:-1]))
+            except ValueError as exc:
+                reason = str(exc)
+                self._drop(reason if reason in _REASONS else BAD_FRAMING)
+                return []
+            self.counts.good += 1
+            return [fr]
         frames: list[Frame] = []
         buf = self._buf
         start = 0
