@@ -240,6 +240,16 @@ class Bridge:
         return self._phase
 
     @property
+    def link_counters(self) -> dict[str, int]:
+        """Host-side counts of the link: frames dropped by reason, stale replies (empty in process)."""
+        dec = getattr(self._link, "dec", None)
+        if dec is None:
+            return {}
+        c = dec.counts
+        return {"good": c.good, "crc": c.crc, "framing": c.framing + c.short + c.length,
+                "oversize": c.oversize, "stale_replies": int(getattr(self._link, "stale_replies", 0))}
+
+    @property
     def true_position_um(self) -> float | None:
         """The twin's noise-free displacement; None on a real bench."""
         if self._phase == _CLOSED or not self._info.has_truth:

@@ -319,4 +319,30 @@ def test_host_drops_unknown_types_from_the_device_and_counts_them() -> None:
     b.arm()
     assert len(b.stream(np.zeros(600)).y_um) == 600
     assert link.stale_replies >= 2 * 4
+    lc = b.link_counters
+    assert lc["stale_replies"] == link.stale_replies and lc["crc"] == 0 and lc["good"] > 8
     b.close()
+
+
+def test_block_and_per_sample_limiters_apply_the_same_rule() -> None:
+    """§6 defines one clamp + slew rule: STREAM (vectorised) and SERVO (per tick) must agree."""
+    rng = np.random.default_rng(4)
+    u = np.clip(np.cumsum(rng.normal(0, 0.4, 800)) + 3.0, -2.9, 12.9)
+    cfg = BridgeConfig(sample_rate_hz=RATE, u_min_v=-1.0, u_max_v=9.0, slew_v_per_s=2000.0)
+    applied = []
+    for mode in ("stream", "servo"):
+        b = open_bridge("twin://?seed=3")
+        b.configure(cfg)
+        tw = spy(b._link.core)
+        b.arm()
+        if mode == "stream":
+            flags = b.stream(u).flags.tolist()
+        else:
+            b.servo_begin()
+            flags = [b.servo_step(x).flags for x in u]
+            tw.codes = tw.codes[1:]                     # drop servo_begin's held sample
+        applied.append((tw.codes[-len(u):], [f & 3 for f in flags]))
+        b.close()
+    assert applied[0] == applied[1]
+    assert any(f & SampleFlag.SLEW_LIMITED for f in applied[0][1])
+    assert any(f & SampleFlag.CLAMPED for f in applied[0][1])
