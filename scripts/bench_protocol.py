@@ -38,12 +38,16 @@ RATE = 50_000
 
 
 def per_tick_us(fn, n: int, repeats: int = 5) -> float:
-    """Best-of-``repeats`` mean µs per call of ``fn(n)`` (the best run is the least disturbed)."""
+    """Best-of-``repeats`` mean µs per call of ``fn(n)``, in this thread's CPU time.
+
+    CPU time (not wall time) leaves out the time the thread was preempted, which on a shared
+    machine dominates wall-clock figures; everything measured here runs in this one thread.
+    """
     runs = []
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        t0 = time.thread_time()
         fn(n)
-        runs.append((time.perf_counter() - t0) / n * 1e6)
+        runs.append((time.thread_time() - t0) / n * 1e6)
     return min(runs)
 
 
@@ -81,9 +85,9 @@ def stream_rate(url: str, n: int) -> float:
     b.configure(BridgeConfig(sample_rate_hz=RATE, watchdog_s=10.0))
     b.arm()
     u = 3.0 + 2.0 * np.sin(np.linspace(0, 20 * np.pi, n))
-    t0 = time.perf_counter()
+    t0 = time.thread_time()
     b.stream(u)
-    dt = time.perf_counter() - t0
+    dt = time.thread_time() - t0
     b.close()
     return n / dt
 
@@ -141,7 +145,8 @@ def main() -> None:
     ap.add_argument("--ticks", type=int, default=20_000)
     a = ap.parse_args()
     n = a.ticks
-    print(f"per servo tick, best of 5 runs of {n} ticks at {RATE} Hz (lockstep), µs")
+    print(f"per servo tick, best of 5 runs of {n} ticks at {RATE} Hz (lockstep), µs of CPU time; "
+          f"load average {os.getloadavg()[0]:.1f}")
     for truth in (False, True):
         base = twin_alone(n, truth)
         d = servo("twin://", n, truth)
@@ -159,7 +164,7 @@ def main() -> None:
     print(f"  codec alone (encode+decode SERVO_OUT and SAMPLE): {codec_us(n):.2f} µs")
     for url in ("twin://", "twin+framed://"):
         rates = [stream_rate(url, 100_000) for _ in range(3)]
-        print(f"  stream {url:15s} {statistics.median(rates) / 1e3:8.1f} k samples/s (100k samples, median of 3)")
+        print(f"  stream {url:15s} {statistics.median(rates) / 1e3:8.1f} k samples/s (100k samples, CPU time, median of 3)")
 
 
 if __name__ == "__main__":

@@ -32,7 +32,7 @@ _crc32 = zlib.crc32
 _BYTE = [bytes((i,)) for i in range(256)]
 
 
-def cobs_encode(data: bytes) -> bytes:
+def py_cobs_encode(data: bytes) -> bytes:
     """Consistent-overhead byte stuffing (canonical form: no trailing 0x01 after a full group)."""
     parts = bytes(data).split(b"\x00")
     if len(data) < 254:
@@ -54,8 +54,8 @@ def cobs_encode(data: bytes) -> bytes:
     return bytes(out)
 
 
-def cobs_decode(enc: bytes) -> bytes:
-    """Inverse of :func:`cobs_encode`. Raises ValueError on a zero byte or a truncated group."""
+def py_cobs_decode(enc: bytes) -> bytes:
+    """Inverse of :func:`py_cobs_encode`. Raises ValueError on a zero byte or a truncated group."""
     n = len(enc)
     if b"\x00" in enc:
         raise ValueError("COBS frame contains a 0x00 byte")
@@ -83,6 +83,24 @@ def cobs_decode(enc: bytes) -> bytes:
         if c != 0xFF and i < n:
             out.append(0)
     return bytes(out)
+
+
+try:  # the `cobs` package's C extension gives the same bytes (checked in the tests), ~15x faster
+    from cobs import cobs as _cobs_c
+
+    def _c_decode(enc: bytes) -> bytes:
+        try:
+            return _cobs_c.decode(enc)
+        except _cobs_c.DecodeError as exc:
+            raise ValueError(f"COBS: {exc}") from None
+
+    cobs_encode = _cobs_c.encode
+    cobs_decode = _c_decode
+    COBS_IMPLEMENTATION = "cobs (C extension)"
+except ImportError:  # pragma: no cover - depends on the environment
+    cobs_encode = py_cobs_encode
+    cobs_decode = py_cobs_decode
+    COBS_IMPLEMENTATION = "pure Python"
 
 
 def encode_packet(msg_type: int, seq: int, payload: bytes = b"") -> bytes:

@@ -9,14 +9,15 @@ import zlib
 import pytest
 
 from piezo_hil.protocol import messages as m
+from piezo_hil.protocol import framing
 from piezo_hil.protocol.framing import (
     MAX_PAYLOAD,
     FrameDecoder,
-    cobs_decode,
-    cobs_encode,
     decode_packet,
     encode_frame,
     encode_packet,
+    py_cobs_decode,
+    py_cobs_encode,
 )
 from piezo_hil.protocol.messages import Msg
 
@@ -34,26 +35,43 @@ COBS_VECTORS = [
 ]
 
 
+# The pure-Python codec always; the one framing uses (the `cobs` C extension where installed) too.
+IMPLS = {"python": (py_cobs_encode, py_cobs_decode), "in use": (framing.cobs_encode, framing.cobs_decode)}
+
+
+@pytest.fixture(params=sorted(IMPLS))
+def cobs_impl(request: pytest.FixtureRequest) -> tuple:
+    return IMPLS[request.param]
+
+
 @pytest.mark.parametrize("data,enc", COBS_VECTORS)
-def test_cobs_vectors(data: bytes, enc: bytes) -> None:
-    assert cobs_encode(data) == enc
-    assert cobs_decode(enc) == data
+def test_cobs_vectors(data: bytes, enc: bytes, cobs_impl: tuple) -> None:
+    encode, decode = cobs_impl
+    assert encode(data) == enc
+    assert decode(enc) == data
 
 
-def test_cobs_decoder_accepts_trailing_01_group() -> None:
+def test_cobs_decoder_accepts_trailing_01_group(cobs_impl: tuple) -> None:
     # non-canonical form of 254 non-zero bytes: FF + data + 01
-    assert cobs_decode(b"\xff" + bytes(range(1, 255)) + b"\x01") == bytes(range(1, 255))
+    assert cobs_impl[1](b"\xff" + bytes(range(1, 255)) + b"\x01") == bytes(range(1, 255))
+
+
+def test_cobs_decoders_reject_bad_groups(cobs_impl: tuple) -> None:
+    for bad in (b"\x05\x01", b"\x01\x00\x01", b"\x03\x11"):
+        with pytest.raises(ValueError):
+            cobs_impl[1](bad)
 
 
 def test_cobs_round_trip_random() -> None:
     rng = random.Random(3)
     for _ in range(600):
         n = rng.randrange(0, 1200)
-        data = bytes(rng.choice((0, 0, 1 + rng.randrange(255))) for _ in range(n))
-        enc = cobs_encode(data)
+        data = bytes(rng.choice((0, 0, 255, 1 + rng.randrange(255))) for _ in range(n))
+        enc = py_cobs_encode(data)
         assert b"\x00" not in enc
-        assert cobs_decode(enc) == data
+        assert py_cobs_decode(enc) == data
         assert len(enc) <= n + n // 254 + 1
+        assert framing.cobs_encode(data) == enc and framing.cobs_decode(enc) == data
 
 
 def test_crc_check_value() -> None:
