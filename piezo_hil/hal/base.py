@@ -21,6 +21,7 @@ from piezo_hil.errors import (
     BridgeConnectionError,
     BridgeError,
     ConfigError,
+    DataError,
     FaultError,
     LifecycleError,
     ProtocolError,
@@ -298,8 +299,6 @@ class Bridge:
             raise ConfigError(f"safe_ramp_s={cfg.safe_ramp_s!r}: must be in 1e-6..10 s")
         if not isinstance(cfg.max_deadline_misses, int) or not 1 <= cfg.max_deadline_misses <= 65535:
             raise ConfigError(f"max_deadline_misses={cfg.max_deadline_misses!r}: must be an integer 1..65535")
-        if cfg.report_truth and not i.has_truth:
-            pass  # a real bench has no truth: quietly off
         inv = self._inv_vlsb
         u_min_code = math.ceil((cfg.u_min_v - self._v0) * inv - 1e-9)
         u_max_code = math.floor((cfg.u_max_v - self._v0) * inv + 1e-9)
@@ -311,6 +310,7 @@ class Bridge:
             if slew < 1:
                 raise ConfigError(f"slew_v_per_s={cfg.slew_v_per_s}: below one DAC LSB/65536 per tick")
             slew = min(slew, SLEW_UNLIMITED - 1)
+        # a real bench has no truth to report: report_truth is then simply off
         flags = int(ConfigFlag.REPORT_TRUTH) if (cfg.report_truth and i.has_truth) else 0
         return WireConfig(cfg.sample_rate_hz, u_min_code, u_max_code, slew,
                           max(1000, round(cfg.watchdog_s * 1e6)), safe_code,
@@ -384,9 +384,10 @@ class Bridge:
         self._require("stream", _ARMED)
         u = np.asarray(u_v, dtype=np.float64).ravel()
         if len(u) == 0:
-            raise ValueError("stream() needs at least one sample")
+            raise DataError("stream() needs at least one sample of u_v")
         if not np.all(np.isfinite(u)):
-            raise ValueError("stream(): u_v contains NaN or inf")
+            bad = int(np.flatnonzero(~np.isfinite(u))[0])
+            raise DataError(f"stream(): u_v[{bad}] = {u[bad]} is not a finite voltage; nothing was sent")
         codes = np.clip(np.rint((u - self._v0) * self._inv_vlsb), 0, self._cmax).astype(np.int64)
         mb = self._info.max_block
         blocks = [codes[k:k + mb] for k in range(0, len(codes), mb)]
@@ -419,6 +420,8 @@ class Bridge:
         """Answer the last sample with ``u_v``; it is applied at the next tick, whose sample returns."""
         if self._phase != _SERVO:
             self._require("servo_step", _SERVO)
+        if not -1e6 < u_v < 1e6:                 # NaN and inf fail this too
+            raise DataError(f"servo_step(u_v={u_v!r}): not a finite voltage; the output holds its last value")
         c = int(round((u_v - self._v0) * self._inv_vlsb))
         if c < 0:
             c = 0

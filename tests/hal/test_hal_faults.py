@@ -14,6 +14,7 @@ from firmware_sim.firmware import make_device
 from piezo_hil.errors import (
     BridgeTimeoutError,
     ConfigError,
+    DataError,
     FaultError,
     LifecycleError,
 )
@@ -346,3 +347,16 @@ def test_block_and_per_sample_limiters_apply_the_same_rule() -> None:
     assert applied[0] == applied[1]
     assert any(f & SampleFlag.SLEW_LIMITED for f in applied[0][1])
     assert any(f & SampleFlag.CLAMPED for f in applied[0][1])
+
+
+def test_non_finite_outputs_are_refused_before_anything_is_sent() -> None:
+    with open_bridge("twin://") as b:
+        b.configure(BridgeConfig(sample_rate_hz=RATE))
+        b.arm()
+        tick = b.status().tick
+        with pytest.raises(DataError, match=r"u_v\[2\] = nan"):
+            b.stream([0.0, 1.0, float("nan")])
+        b.servo_begin()
+        with pytest.raises(DataError, match="not a finite voltage"):
+            b.servo_step(float("inf"))
+        assert b.servo_step(1.0).tick == tick + 1        # nothing was played before
