@@ -140,6 +140,7 @@ def bench_raw(seconds: float) -> dict[str, Figures]:
 
 _SAMPLE = struct.Struct("<IIQ")
 RATE_LADDER_HZ = (500, 1000, 2000, 3000, 4000, 5000, 6000, 8000, 10000, 12500, 15000, 20000, 25000)
+SERVO_LADDER_HZ = tuple(r for r in RATE_LADDER_HZ if r >= 1000)  # the bridge's lowest rate is 1 kHz
 MISS_LIMIT = 0.001  # deadline misses under 0.1 %
 
 
@@ -223,8 +224,8 @@ def search_rate(run: Callable[[float], PacedResult], label: str, ladder: tuple[i
     return best
 
 
-def _rate_text(rate_hz: float) -> str:
-    return f"{rate_hz:.0f} Hz" if rate_hz > 0 else f"none (below {RATE_LADDER_HZ[0]} Hz)"
+def _rate_text(rate_hz: float, ladder: tuple[int, ...] = RATE_LADDER_HZ) -> str:
+    return f"{rate_hz:.0f} Hz" if rate_hz > 0 else f"none (not even {ladder[0]} Hz)"
 
 
 def bench_raw_paced(seconds: float, names: tuple[str, ...]) -> dict[str, float]:
@@ -242,6 +243,7 @@ def bench_raw_paced(seconds: float, names: tuple[str, ...]) -> dict[str, float]:
 
 # ------------------------------------------------------------------------------------ servo
 SERVO_RATE_LOCKSTEP_HZ = 20_000  # the device's virtual sample rate in lockstep (it does not pace)
+OVERHEAD_US: dict[str, float] = {}  # in-process HAL/firmware cost per tick, filled by bench_servo_lockstep
 
 
 def _servo_config(rate_hz: int) -> object:
@@ -312,19 +314,18 @@ def _servo_loop(b: object, seconds: float, max_ticks: int | None = None) -> tupl
 
 
 def twin_step_cost_s(n: int = 20000) -> float:
-    """Seconds per ``Twin.step`` (the plant physics alone), measured in this process."""
+    """Median seconds per ``Twin.step`` (the plant physics alone), timed call by call like servo_step."""
     from firmware_sim.twin import Twin
 
     twin = Twin("p753_e501", sample_rate_hz=SERVO_RATE_LOCKSTEP_HZ, seed=1)
     code = 1 << 15
     clock = time.perf_counter
-    best = math.inf
-    for _ in range(3):
+    lat: list[float] = []
+    for k in range(n):
         t0 = clock()
-        for k in range(n):
-            twin.step(code + (k & 255))
-        best = min(best, (clock() - t0) / n)
-    return best
+        twin.step(code + (k & 255))
+        lat.append(clock() - t0)
+    return Figures(n, 1.0, lat).pct(50)
 
 
 def bench_servo_lockstep(seconds: float, raw: dict[str, Figures]) -> dict[str, Figures]:
@@ -344,8 +345,10 @@ def bench_servo_lockstep(seconds: float, raw: dict[str, Figures]) -> dict[str, F
         extra = ""
         if name == "in-process":
             phys_us = twin_step_cost_s() * 1e6
-            extra = (f"  = {per_tick_us:.1f} µs per tick: twin physics {phys_us:.1f} µs + HAL/firmware "
-                     f"overhead {per_tick_us - phys_us:.1f} µs")
+            tick_us = fig.pct(50) * 1e6
+            OVERHEAD_US["in-process"] = tick_us - phys_us
+            extra = (f"  median tick {tick_us:.1f} µs = twin physics {phys_us:.1f} µs + HAL/firmware "
+                     f"{tick_us - phys_us:.1f} µs (mean {per_tick_us:.1f} µs)")
         print(f"  {name:13s} {fig.row()}  {100 * ratio:5.1f} % of raw{extra}", flush=True)
     return out
 
@@ -379,8 +382,10 @@ def bench_servo_search(seconds: float, names: tuple[str, ...], rt_priority: int 
           f"{100 * MISS_LIMIT:g} % (firmware's counter)")
     out: dict[str, float] = {}
     for name in names:
-        out[name] = search_rate(lambda rate, name=name: servo_realtime(name, rate, seconds, rt_priority), name)
-        print(f"  {name:13s} highest servo rate with < 0.1 % misses: {_rate_text(out[name])}", flush=True)
+        out[name] = search_rate(lambda rate, name=name: servo_realtime(name, rate, seconds, rt_priority), name,
+                                SERVO_LADDER_HZ)
+        print(f"  {name:13s} highest servo rate with < 0.1 % misses: {_rate_text(out[name], SERVO_LADDER_HZ)}",
+              flush=True)
     return out
 
 
@@ -421,10 +426,20 @@ def main(argv: list[str] | None = None) -> int:
     if _bridge_available() is None:
         print("\nSERVO: the Bridge (piezo_hil.hal.open_bridge) is not available in this tree; raw baseline only")
         return 0
-    bench_servo_lockstep(seconds, raw)
+    servo = bench_servo_lockstep(seconds, raw)
     bench_servo_realtime(seconds, args.rt_rate, args.rt)
-    if not args.no_search:
-        bench_servo_search(search_s, ("pty", "socket"), args.rt)
+    best = bench_servo_search(search_s, ("pty", "socket"), args.rt) if not args.no_search else {}
+    print("\nAGAINST THE GOALS (issue 3)")
+    overhead_us = OVERHEAD_US["in-process"]
+    print(f"  in-process protocol+HAL overhead per tick <= 10 µs: {overhead_us:.1f} µs "
+          f"({'met' if overhead_us <= 10 else 'NOT met'})")
+    for name in ("pty", "socket"):
+        ratio = servo[name].rate_hz / raw[name].rate_hz
+        print(f"  {name:6s} lockstep servo >= 50 % of raw: {100 * ratio:.0f} % ({'met' if ratio >= 0.5 else 'NOT met'})")
+    for name, rate in best.items():
+        print(f"  {name:6s} real-time >= 2 kHz for {search_s:g} s with < 0.1 % misses: {_rate_text(rate, SERVO_LADDER_HZ)} "
+              f"({'met' if rate >= 2000 else 'NOT met'})")
+    print(f"  load average at the end: {os.getloadavg()[0]:.2f}")
     return 0
 
 
