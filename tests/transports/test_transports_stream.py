@@ -233,3 +233,14 @@ def test_a_taken_tcp_port_is_a_clear_server_error(tcp_echo) -> None:
                           cwd=os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))))
     assert proc.returncode == 1
     assert f"cannot serve on 127.0.0.1:{port}" in proc.stderr and "in use" in proc.stderr
+
+
+def test_a_held_serial_port_is_not_shared(pty_echo) -> None:
+    first = open_serial(pty_echo.url)
+    try:
+        with pytest.raises(BridgeConnectionError, match="held by another process"):
+            open_serial(pty_echo.url)
+        first.write(b"mine")
+        assert read_exactly(first, 4) == b"mine"
+    finally:
+        first.close()
