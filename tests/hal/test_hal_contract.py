@@ -44,6 +44,7 @@ class _Served:
             backend = EmulatedUsbBackend(make_device(seed=SEED, realtime=realtime))
             op = lambda: open_bridge("usb://1209:0001?timeout=5", backend=backend)  # noqa: E731
             op.kill = backend.unplug  # type: ignore[attr-defined]
+            op.device = backend.device  # type: ignore[attr-defined]
             return op
         serve = serve_pty if kind == "pty" else serve_tcp
         srv = self._stack.enter_context(serve(twin="p753_e501", seed=SEED, realtime=realtime))
@@ -266,6 +267,11 @@ def test_contract_realtime_device_then_link_loss(kind: str) -> None:
                 b.servo_step(3.0)
         msg = str(ei.value)
         assert "servo_step" in msg and "watchdog" in msg and "safe" in msg
+        if kind == "usb":                          # the board is still here to look at
+            dev = op.device
+            assert (dev.core.state, dev.core.fault) == (5, Fault.LINK_LOST)
+            dev.poll(time.monotonic() + 0.05)      # ramp time passes (safe_ramp_s = 0.05 s)
+            assert dev.core.code == b.u_to_code(0.0)
         b.close()                                  # closing a dead link is quiet
     finally:
         s.close()
