@@ -7,8 +7,10 @@
 
 from __future__ import annotations
 
+from piezo_hil.protocol.messages import Fault, SampleFlag
+
 from .base import Bridge, BridgeConfig, BridgeInfo, ServoSample, StreamResult
 from .registry import BACKENDS, open_bridge, register_backend
 
-__all__ = ["Bridge", "BridgeConfig", "BridgeInfo", "ServoSample", "StreamResult", "BACKENDS",
-           "open_bridge", "register_backend"]
+__all__ = ["Bridge", "BridgeConfig", "BridgeInfo", "ServoSample", "StreamResult", "SampleFlag", "Fault",
+           "BACKENDS", "open_bridge", "register_backend"]
