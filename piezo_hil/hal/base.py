@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import asdict, dataclass, field
-from typing import Any, NamedTuple, Protocol
+from typing import Any, Iterator, NamedTuple, Protocol, Sequence
 
 import numpy as np
 
@@ -150,7 +150,7 @@ class Link(Protocol):
     def disarm(self) -> int: ...
     def clear_fault(self) -> int: ...
     def status(self) -> Status: ...
-    def stream_blocks(self, blocks: list[np.ndarray], truth: bool) -> list[BlockReplyArrays]: ...
+    def stream_blocks(self, blocks: Sequence[np.ndarray], truth: bool) -> list[BlockReplyArrays]: ...
     def servo_begin(self) -> tuple[int, int, int, int, float]: ...
     def servo_out(self, tick: int, code: int) -> tuple[int, int, int, int, float]: ...
     def servo_end(self) -> int: ...
@@ -195,6 +195,29 @@ def fault_error(fault: int, context: str) -> FaultError:
     why = _FAULT_TEXT.get(f, f.name)
     return FaultError(f"{context}: {why}; output ramped to the safe voltage. "
                       "Call clear_fault() and configure/arm again.", code=int(f), name=f.name)
+
+
+class _CodeBlocks:
+    """A stream's DAC codes, cut into protocol blocks and converted only when the link sends each.
+
+    Converting block by block means the first frame leaves at once however long the stream
+    is (the watchdog is fed from the start), and memory stays one block of codes.
+    """
+
+    def __init__(self, u_v: np.ndarray, max_block: int, v0: float, inv_lsb: float, cmax: int) -> None:
+        self._u, self._mb, self._v0, self._inv, self._cmax = u_v, max_block, v0, inv_lsb, cmax
+
+    def __len__(self) -> int:
+        return -(-len(self._u) // self._mb)
+
+    def __getitem__(self, i: int) -> np.ndarray:
+        if not 0 <= i < len(self):
+            raise IndexError(i)
+        chunk = self._u[i * self._mb:(i + 1) * self._mb]
+        return np.clip(np.rint((chunk - self._v0) * self._inv), 0, self._cmax).astype(np.int64)
+
+    def __iter__(self) -> Iterator[np.ndarray]:
+        return (self[i] for i in range(len(self)))
 
 
 _new_tuple = tuple.__new__    # builds a NamedTuple without its Python-level __new__ (per-tick path)
@@ -388,9 +411,7 @@ class Bridge:
         if not np.all(np.isfinite(u)):
             bad = int(np.flatnonzero(~np.isfinite(u))[0])
             raise DataError(f"stream(): u_v[{bad}] = {u[bad]} is not a finite voltage; nothing was sent")
-        codes = np.clip(np.rint((u - self._v0) * self._inv_vlsb), 0, self._cmax).astype(np.int64)
-        mb = self._info.max_block
-        blocks = [codes[k:k + mb] for k in range(0, len(codes), mb)]
+        blocks = _CodeBlocks(u, self._info.max_block, self._v0, self._inv_vlsb, self._cmax)
         try:
             replies = self._link.stream_blocks(blocks, self._truth)
         except FaultError as e:

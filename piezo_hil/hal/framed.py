@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import time
 from collections import deque
-from typing import Protocol
+from typing import Protocol, Sequence
 
 import numpy as np
 
@@ -165,7 +165,7 @@ class FramedLink:
             self.t.close()
 
     # ------------------------------------------------------------------ streaming
-    def stream_blocks(self, blocks: list[np.ndarray], truth: bool) -> list[BlockReplyArrays]:
+    def stream_blocks(self, blocks: Sequence[np.ndarray], truth: bool) -> list[BlockReplyArrays]:
         assert self.info is not None
         cap = self.info.fifo_capacity
         window = 4 if self.realtime else 2
@@ -173,15 +173,16 @@ class FramedLink:
         level = 0
         out: list[BlockReplyArrays] = []
         i, nb = 0, len(blocks)
-        while i < nb or inflight:
-            while i < nb and len(inflight) < window and level + len(blocks[i]) <= cap:
-                b = blocks[i]
+        b = blocks[0] if nb else None              # the next block to send (converted once)
+        while b is not None or inflight:
+            while b is not None and len(inflight) < window and level + len(b) <= cap:
                 payload = m.STREAM_HEAD.pack(self._block_id, len(b), StreamFlag.LAST if i == nb - 1 else 0) \
                     + b.astype("<u2").tobytes()
                 self._block_id = (self._block_id + 1) & 0xFFFFFFFF
                 inflight.append((self._send(Msg.STREAM, payload, "stream"), len(b)))
                 level += len(b)
                 i += 1
+                b = blocks[i] if i < nb else None
             seq, n = inflight[0]
             deadline = time.monotonic() + self.timeout_s + (n / self._rate() if self.realtime else 0.0)
             while True:

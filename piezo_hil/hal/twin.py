@@ -11,7 +11,7 @@ bundled twin, default ``p753_e501``).
 from __future__ import annotations
 
 import time
-from typing import Any
+from typing import Any, Sequence
 from urllib.parse import parse_qs, urlsplit
 
 import numpy as np
@@ -99,10 +99,11 @@ class DirectLink:
         self.core.touch(_mono())
         return self.core.status()
 
-    def stream_blocks(self, blocks: list[np.ndarray], truth: bool) -> list[BlockReplyArrays]:
+    def stream_blocks(self, blocks: Sequence[np.ndarray], truth: bool) -> list[BlockReplyArrays]:
         out = []
+        last = len(blocks) - 1
         for i, b in enumerate(blocks):
-            r = self._call("stream", self.core.stream, 0, i, b, 1 if i == len(blocks) - 1 else 0)
+            r = self._call("stream", self.core.stream, 0, i, b, 1 if i == last else 0)
             out.append(BlockReplyArrays(r.first_tick, r.fifo_level, r.adc, r.flags, r.truth))
         return out
 

@@ -360,3 +360,12 @@ def test_non_finite_outputs_are_refused_before_anything_is_sent() -> None:
         with pytest.raises(DataError, match="not a finite voltage"):
             b.servo_step(float("inf"))
         assert b.servo_step(1.0).tick == tick + 1        # nothing was played before
+
+
+def test_a_long_stream_keeps_feeding_the_watchdog() -> None:
+    """Each block is a frame: a stream much longer than watchdog_s never trips it."""
+    with open_bridge("twin://") as b:
+        b.configure(BridgeConfig(sample_rate_hz=50_000, watchdog_s=0.3))
+        b.arm()
+        r = b.stream(np.full(100_000, 1.0))        # about 200 blocks, well over 0.3 s here
+        assert len(r.y_um) == 100_000 and b.status().fault == Fault.NONE
