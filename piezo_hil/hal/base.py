@@ -376,7 +376,10 @@ class Bridge:
                     pass  # the device goes safe by its watchdog anyway
         finally:
             self._phase = _CLOSED
-            self._link.close()
+            try:
+                self._link.close()
+            except BridgeConnectionError:
+                pass  # the link was already gone: closed is what we wanted
 
     def __enter__(self) -> Bridge:
         return self
