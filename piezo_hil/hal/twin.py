@@ -11,7 +11,7 @@ bundled twin, default ``p753_e501``).
 from __future__ import annotations
 
 import time
-from typing import Any, Sequence
+from typing import Any, Callable, Sequence
 from urllib.parse import parse_qs, urlsplit
 
 import numpy as np
@@ -21,8 +21,6 @@ from piezo_hil.protocol.framing import PROTOCOL_VERSION
 from piezo_hil.protocol.messages import DeviceInfo, Status, WireConfig
 
 from .base import BlockReplyArrays, Bridge, device_error
-
-_mono = time.monotonic
 
 
 def twin_options(url: str) -> dict[str, Any]:
@@ -52,8 +50,9 @@ def twin_options(url: str) -> dict[str, Any]:
 class DirectLink:
     """Calls the firmware core directly; DeviceError becomes the same host exception a frame would."""
 
-    def __init__(self, device: Any) -> None:
+    def __init__(self, device: Any, clock: Callable[[], float] = time.monotonic) -> None:
         from firmware_sim.firmware.core import DeviceError
+        self.clock = clock                 # the device's wall clock (tests may pass a fake one)
         self.device = device
         self.core = device.core
         self._DeviceError = DeviceError
@@ -64,7 +63,7 @@ class DirectLink:
         return device_error(int(e.code), what, int(c.state), int(c.fault), e.detail, str(e))
 
     def _call(self, what: str, fn: Any, *args: Any) -> Any:
-        now = _mono()
+        now = self.clock()
         c = self.core
         try:
             c.touch(now)
@@ -96,7 +95,7 @@ class DirectLink:
         return int(self._call("servo_end", self.core.servo_end))
 
     def status(self) -> Status:
-        self.core.touch(_mono())
+        self.core.touch(self.clock())
         return self.core.status()
 
     def stream_blocks(self, blocks: Sequence[np.ndarray], truth: bool) -> list[BlockReplyArrays]:
@@ -112,7 +111,7 @@ class DirectLink:
 
     def servo_out(self, tick: int, code: int) -> tuple[int, int, int, int, float]:
         c = self.core
-        now = _mono()
+        now = self.clock()
         if now - c.last_rx_s > self._wd_s:
             c.check_watchdog(now)          # expired: faults, and servo_out then refuses
         c.last_rx_s = now                  # feeds the watchdog, as a valid frame would
@@ -129,7 +128,7 @@ class DirectLink:
         return None if tw is None else float(tw.true_position_um)
 
     def close(self) -> None:
-        self.device.link_lost(_mono())
+        self.device.link_lost(self.clock())
 
 
 def open_twin(url: str = "twin://", **overrides: Any) -> Bridge:

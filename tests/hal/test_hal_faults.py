@@ -363,9 +363,16 @@ def test_non_finite_outputs_are_refused_before_anything_is_sent() -> None:
 
 
 def test_a_long_stream_keeps_feeding_the_watchdog() -> None:
-    """Each block is a frame: a stream much longer than watchdog_s never trips it."""
-    with open_bridge("twin://") as b:
-        b.configure(BridgeConfig(sample_rate_hz=50_000, watchdog_s=0.3))
-        b.arm()
-        r = b.stream(np.full(100_000, 1.0))        # about 200 blocks, well over 0.3 s here
-        assert len(r.y_um) == 100_000 and b.status().fault == Fault.NONE
+    """Each block is a frame: a stream far longer than watchdog_s never trips it."""
+    from piezo_hil.hal.twin import DirectLink
+    clock = FakeClock(auto_s=0.01)                      # 10 ms of wall time per device clock reading
+    b = Bridge(DirectLink(make_device(seed=0), clock), "twin://")
+    b.configure(BridgeConfig(sample_rate_hz=50_000, watchdog_s=0.05))
+    b.arm()
+    t0 = clock.t
+    r = b.stream(np.full(100_000, 1.0))               # 196 blocks
+    assert clock.t - t0 > 1.0                          # far longer than the watchdog...
+    assert len(r.y_um) == 100_000 and b.status().fault == Fault.NONE   # ...yet it was fed all along
+    clock.advance(0.2)                                 # and a real silence does trip it
+    with pytest.raises(FaultError, match="watchdog"):
+        b.stream(np.full(10, 1.0))
