@@ -50,7 +50,7 @@ class FramedLink:
         self.stale_replies = 0       # replies whose seq matched no outstanding request
         self.faults_seen: list[int] = []
         self._closed = False
-        self._tick_ref = 0
+        self._tick_ref: int | None = None
 
     # ------------------------------------------------------------------ low level
     def _send(self, t: int, payload: bytes = b"", what: str = "") -> int:
@@ -203,7 +203,7 @@ class FramedLink:
             tr = None if r.truth is None else np.frombuffer(r.truth, dtype="<f4")
             if tr is not None and len(tr):
                 self._last_truth = float(tr[-1])
-            out.append(BlockReplyArrays(r.first_tick, r.fifo_level, np.frombuffer(r.adc_codes, dtype="<u2"),
+            out.append(BlockReplyArrays(self._unwrap(r.first_tick, self._tick_ref), r.fifo_level, np.frombuffer(r.adc_codes, dtype="<u2"),
                                         np.frombuffer(r.flags, dtype=np.uint8), tr))
         return out
 
@@ -211,19 +211,24 @@ class FramedLink:
         return float(self._wire.sample_rate_hz) if self._wire else 1.0
 
     # ------------------------------------------------------------------ servo
-    def _decode_sample(self, p: bytes, ref: int) -> tuple[int, int, int, int, float]:
+    def _decode_sample(self, p: bytes, ref: int | None) -> tuple[int, int, int, int, float]:
         if self._truth:
             t32, adc, applied, flags, truth = _SAMPLE_T(p)
             self._last_truth = truth
         else:
             t32, adc, applied, flags = _SAMPLE(p)
             truth = _NAN
-        d = (t32 - ref) & 0xFFFFFFFF
-        if d >= 0x80000000:
-            d -= 0x100000000
-        tick = ref + d
+        return self._unwrap(t32, ref), adc, applied, flags, truth
+
+    def _unwrap(self, t32: int, ref: int | None) -> int:
+        """Wire ticks are u32: extend them to the device's full count around the last one seen."""
+        if ref is None:
+            tick = t32
+        else:
+            d = (t32 - ref) & 0xFFFFFFFF
+            tick = ref + (d - 0x100000000 if d >= 0x80000000 else d)
         self._tick_ref = tick
-        return tick, adc, applied, flags, truth
+        return tick
 
     def servo_begin(self) -> tuple[int, int, int, int, float]:
         fr = self._request(Msg.SERVO_BEGIN, b"", Msg.SAMPLE, "servo_begin")

@@ -376,3 +376,16 @@ def test_a_long_stream_keeps_feeding_the_watchdog() -> None:
     clock.advance(0.2)                                 # and a real silence does trip it
     with pytest.raises(FaultError, match="watchdog"):
         b.stream(np.full(10, 1.0))
+
+
+def test_tick_counter_wraps_on_the_wire_not_on_the_host() -> None:
+    b, dev, _ = framed()
+    b.configure(BridgeConfig(sample_rate_hz=RATE))
+    b.arm()
+    dev.core.tick = 2**32 - 3                          # the u32 wire tick is about to wrap
+    s = b.servo_begin()
+    ticks = [s.tick] + [b.servo_step(1.0).tick for _ in range(6)]
+    assert ticks == list(range(2**32 - 3, 2**32 + 4))
+    b.servo_end()
+    r = b.stream(np.zeros(10))
+    assert r.first_tick == 2**32 + 4
