@@ -7,9 +7,11 @@ wrong sequence number is a stale answer to an earlier request and is dropped and
 
 from __future__ import annotations
 
+import math
+import struct
 import time
 from collections import deque
-from typing import Protocol, Sequence
+from typing import Any, Callable, Protocol, Sequence
 
 import numpy as np
 
@@ -24,6 +26,32 @@ _SERVO_OUT = m.SERVO_OUT.pack
 _SAMPLE = m.SAMPLE.unpack
 _SAMPLE_T = m.SAMPLE_TRUTH.unpack
 _NAN = float("nan")
+
+
+def _decoded(fn: Callable[[bytes], Any], payload: bytes, what: str) -> Any:
+    """Decode a reply payload; a wrong size or layout is a ProtocolError naming the message."""
+    try:
+        return fn(payload)
+    except (struct.error, ValueError, UnicodeError) as e:
+        raise ProtocolError(f"{what} malformed ({len(payload)} bytes): {e}") from None
+
+
+def _check_info(i: DeviceInfo) -> None:
+    """A handshake the host cannot work with is a ProtocolError naming the field (§3)."""
+    max_block = (m.MAX_PAYLOAD - m.BLOCK_HEAD.size) // 7
+    checks = {
+        "dac_bits": 1 <= i.dac_bits <= 16, "adc_bits": 1 <= i.adc_bits <= 16,
+        "min_rate_hz": 1 <= i.min_rate_hz <= i.max_rate_hz,
+        "max_block": 1 <= i.max_block <= max_block, "fifo_capacity": i.fifo_capacity >= i.max_block,
+        "dac_v_per_code": math.isfinite(i.dac_v_per_code) and i.dac_v_per_code > 0,
+        "adc_v_per_code": math.isfinite(i.adc_v_per_code) and i.adc_v_per_code > 0,
+        "sensor_um_per_v": math.isfinite(i.sensor_um_per_v) and i.sensor_um_per_v != 0,
+        "dac_v0": math.isfinite(i.dac_v0), "adc_v0": math.isfinite(i.adc_v0),
+        "sensor_um0": math.isfinite(i.sensor_um0),
+    }
+    bad = [k for k, ok in checks.items() if not ok]
+    if bad:
+        raise ProtocolError(f"handshake: the bridge reported unusable {', '.join(bad)}")
 
 
 class Transport(Protocol):
@@ -122,20 +150,21 @@ class FramedLink:
         if info.protocol_version >> 8 != PROTOCOL_VERSION >> 8:
             raise ProtocolError(f"handshake: bridge speaks protocol {info.protocol_version >> 8}.x, "
                                 f"host {PROTOCOL_VERSION >> 8}.x")
+        _check_info(info)
         self.info = info
         self.realtime = bool(info.capabilities & Cap.REALTIME)
         return info
 
     def configure(self, c: WireConfig) -> WireConfig:
         fr = self._request(Msg.CONFIGURE, m.encode_config(c), Msg.CONFIG_ACK, "configure", False)
-        applied = m.decode_config(fr.payload)
+        applied = _decoded(m.decode_config, fr.payload, "configure: CONFIG_ACK")
         self._wire = applied
         self._truth = bool(applied.flags & m.ConfigFlag.REPORT_TRUTH)
         return applied
 
     def _cmd(self, t: Msg, what: str, fault_raises: bool = True) -> int:
         fr = self._request(t, b"", Msg.ACK, what, fault_raises)
-        return m.ACK.unpack(fr.payload)[1]
+        return _decoded(m.ACK.unpack, fr.payload, f"{what}: ACK")[1]
 
     def arm(self) -> int:
         return self._cmd(Msg.ARM, "arm")
@@ -151,7 +180,7 @@ class FramedLink:
 
     def status(self) -> m.Status:
         fr = self._request(Msg.STATUS_REQ, b"", Msg.STATUS, "status", False)
-        return m.decode_status(fr.payload)
+        return _decoded(m.decode_status, fr.payload, "status: STATUS")
 
     def ping(self, payload: bytes = b"") -> bytes:
         return self._request(Msg.PING, payload, Msg.PONG, "ping", False).payload
@@ -196,7 +225,7 @@ class FramedLink:
             level -= n
             try:
                 r = m.decode_block(fr.payload, truth)
-            except ValueError as e:
+            except (ValueError, struct.error) as e:
                 raise ProtocolError(f"stream: malformed BLOCK: {e}") from e
             if r.flags and len(r.flags) != n:
                 raise ProtocolError(f"stream: BLOCK has {len(r.flags)} samples, block sent had {n}")
@@ -212,12 +241,15 @@ class FramedLink:
 
     # ------------------------------------------------------------------ servo
     def _decode_sample(self, p: bytes, ref: int | None) -> tuple[int, int, int, int, float]:
-        if self._truth:
-            t32, adc, applied, flags, truth = _SAMPLE_T(p)
-            self._last_truth = truth
-        else:
-            t32, adc, applied, flags = _SAMPLE(p)
-            truth = _NAN
+        try:
+            if self._truth:
+                t32, adc, applied, flags, truth = _SAMPLE_T(p)
+                self._last_truth = truth
+            else:
+                t32, adc, applied, flags = _SAMPLE(p)
+                truth = _NAN
+        except struct.error:
+            raise ProtocolError(f"servo: malformed SAMPLE ({len(p)} bytes)") from None
         return self._unwrap(t32, ref), adc, applied, flags, truth
 
     def _unwrap(self, t32: int, ref: int | None) -> int:

@@ -11,6 +11,8 @@ import struct
 from dataclasses import astuple, dataclass
 from enum import IntEnum, IntFlag
 
+from piezo_hil.protocol.framing import MAX_PAYLOAD
+
 
 class Msg(IntEnum):
     """Message types. Host → device below 0x80; device → host from 0x80."""

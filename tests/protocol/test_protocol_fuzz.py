@@ -158,3 +158,59 @@ def test_firmware_bug_goes_safe_instead_of_crashing() -> None:
     assert (code, req, state, fault) == (Err.FAULTED, Msg.STREAM, 5, 4)
     assert any(g.msg_type == Msg.FAULT for g in got)
     assert dev.core.code == 12288                       # ramped to the safe code
+
+
+class HostileTransport:
+    """A 'device' that answers every request with the awaited reply type and echoed seq, but a
+    random payload (sometimes the right size, sometimes not): the host must fail typed, never crash."""
+
+    REPLY = {Msg.CONFIGURE: (Msg.CONFIG_ACK, m.CONFIG.size), Msg.ARM: (Msg.ACK, 2), Msg.DISARM: (Msg.ACK, 2),
+             Msg.STATUS_REQ: (Msg.STATUS, m.STATUS.size), Msg.SERVO_BEGIN: (Msg.SAMPLE, 13),
+             Msg.SERVO_OUT: (Msg.SAMPLE, 13), Msg.SERVO_END: (Msg.ACK, 2), Msg.STREAM: (Msg.BLOCK, 13 + 7 * 8),
+             Msg.CLEAR_FAULT: (Msg.ACK, 2)}
+
+    def __init__(self, rng: random.Random) -> None:
+        self.rng = rng
+        self.real = make_device(seed=0)
+        self.out = b""
+
+    def write(self, data: bytes) -> None:
+        (fr,) = FrameDecoder().feed(data)
+        if fr.msg_type == Msg.HELLO:
+            self.out += self.real.receive(data, 0.0)
+            return
+        t, size = self.REPLY[fr.msg_type]
+        n = size if self.rng.random() < 0.5 else self.rng.randrange(0, 80)
+        self.out += encode_frame(t, fr.seq, self.rng.randbytes(n))
+
+    def read(self, timeout_s: float) -> bytes:
+        data, self.out = self.out, b""
+        return data
+
+    def close(self) -> None:
+        pass
+
+
+def test_hostile_replies_give_typed_errors_only() -> None:
+    import numpy as np
+
+    from piezo_hil.errors import PiezoHilError
+    from piezo_hil.hal import Bridge, BridgeConfig
+    from piezo_hil.hal.framed import FramedLink
+
+    rng = random.Random(99)
+    typed = 0
+    for i in range(400):
+        b = Bridge(FramedLink(HostileTransport(rng), timeout_s=0.001), "hostile://")
+        try:
+            b.configure(BridgeConfig(sample_rate_hz=20_000))
+            b.arm()
+            b.stream(np.zeros(8))
+            b.servo_begin()
+            for _ in range(5):
+                b.servo_step(1.0)
+            b.status()
+        except PiezoHilError:
+            typed += 1
+        b.close()
+    assert typed > 300
