@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import asdict, dataclass, field
-from typing import Any, NamedTuple, Protocol
+from typing import Any, Iterator, NamedTuple, Protocol, Sequence
 
 import numpy as np
 
@@ -21,6 +21,7 @@ from piezo_hil.errors import (
     BridgeConnectionError,
     BridgeError,
     ConfigError,
+    DataError,
     FaultError,
     LifecycleError,
     ProtocolError,
@@ -149,7 +150,7 @@ class Link(Protocol):
     def disarm(self) -> int: ...
     def clear_fault(self) -> int: ...
     def status(self) -> Status: ...
-    def stream_blocks(self, blocks: list[np.ndarray], truth: bool) -> list[BlockReplyArrays]: ...
+    def stream_blocks(self, blocks: Sequence[np.ndarray], truth: bool) -> list[BlockReplyArrays]: ...
     def servo_begin(self) -> tuple[int, int, int, int, float]: ...
     def servo_out(self, tick: int, code: int) -> tuple[int, int, int, int, float]: ...
     def servo_end(self) -> int: ...
@@ -196,6 +197,31 @@ def fault_error(fault: int, context: str) -> FaultError:
                       "Call clear_fault() and configure/arm again.", code=int(f), name=f.name)
 
 
+class _CodeBlocks:
+    """A stream's DAC codes, cut into protocol blocks and converted only when the link sends each.
+
+    Converting block by block means the first frame leaves at once however long the stream
+    is (the watchdog is fed from the start), and memory stays one block of codes.
+    """
+
+    def __init__(self, u_v: np.ndarray, max_block: int, v0: float, inv_lsb: float, cmax: int) -> None:
+        self._u, self._mb, self._v0, self._inv, self._cmax = u_v, max_block, v0, inv_lsb, cmax
+
+    def __len__(self) -> int:
+        return -(-len(self._u) // self._mb)
+
+    def __getitem__(self, i: int) -> np.ndarray:
+        if not 0 <= i < len(self):
+            raise IndexError(i)
+        chunk = self._u[i * self._mb:(i + 1) * self._mb]
+        return np.clip(np.rint((chunk - self._v0) * self._inv), 0, self._cmax).astype(np.int64)
+
+    def __iter__(self) -> Iterator[np.ndarray]:
+        return (self[i] for i in range(len(self)))
+
+
+_new_tuple = tuple.__new__    # builds a NamedTuple without its Python-level __new__ (per-tick path)
+
 # ---------------------------------------------------------------------- the bridge
 _OPEN, _CONFIGURED, _ARMED, _SERVO, _CLOSED = "open", "configured", "armed", "servo", "closed"
 
@@ -236,6 +262,16 @@ class Bridge:
     def phase(self) -> str:
         """open, configured, armed, servo or closed."""
         return self._phase
+
+    @property
+    def link_counters(self) -> dict[str, int]:
+        """Host-side counts of the link: frames dropped by reason, stale replies (empty in process)."""
+        dec = getattr(self._link, "dec", None)
+        if dec is None:
+            return {}
+        c = dec.counts
+        return {"good": c.good, "crc": c.crc, "framing": c.framing + c.short + c.length,
+                "oversize": c.oversize, "stale_replies": int(getattr(self._link, "stale_replies", 0))}
 
     @property
     def true_position_um(self) -> float | None:
@@ -286,8 +322,6 @@ class Bridge:
             raise ConfigError(f"safe_ramp_s={cfg.safe_ramp_s!r}: must be in 1e-6..10 s")
         if not isinstance(cfg.max_deadline_misses, int) or not 1 <= cfg.max_deadline_misses <= 65535:
             raise ConfigError(f"max_deadline_misses={cfg.max_deadline_misses!r}: must be an integer 1..65535")
-        if cfg.report_truth and not i.has_truth:
-            pass  # a real bench has no truth: quietly off
         inv = self._inv_vlsb
         u_min_code = math.ceil((cfg.u_min_v - self._v0) * inv - 1e-9)
         u_max_code = math.floor((cfg.u_max_v - self._v0) * inv + 1e-9)
@@ -299,6 +333,7 @@ class Bridge:
             if slew < 1:
                 raise ConfigError(f"slew_v_per_s={cfg.slew_v_per_s}: below one DAC LSB/65536 per tick")
             slew = min(slew, SLEW_UNLIMITED - 1)
+        # a real bench has no truth to report: report_truth is then simply off
         flags = int(ConfigFlag.REPORT_TRUTH) if (cfg.report_truth and i.has_truth) else 0
         return WireConfig(cfg.sample_rate_hz, u_min_code, u_max_code, slew,
                           max(1000, round(cfg.watchdog_s * 1e6)), safe_code,
@@ -341,7 +376,10 @@ class Bridge:
                     pass  # the device goes safe by its watchdog anyway
         finally:
             self._phase = _CLOSED
-            self._link.close()
+            try:
+                self._link.close()
+            except BridgeConnectionError:
+                pass  # the link was already gone: closed is what we wanted
 
     def __enter__(self) -> Bridge:
         return self
@@ -372,12 +410,11 @@ class Bridge:
         self._require("stream", _ARMED)
         u = np.asarray(u_v, dtype=np.float64).ravel()
         if len(u) == 0:
-            raise ValueError("stream() needs at least one sample")
+            raise DataError("stream() needs at least one sample of u_v")
         if not np.all(np.isfinite(u)):
-            raise ValueError("stream(): u_v contains NaN or inf")
-        codes = np.clip(np.rint((u - self._v0) * self._inv_vlsb), 0, self._cmax).astype(np.int64)
-        mb = self._info.max_block
-        blocks = [codes[k:k + mb] for k in range(0, len(codes), mb)]
+            bad = int(np.flatnonzero(~np.isfinite(u))[0])
+            raise DataError(f"stream(): u_v[{bad}] = {u[bad]} is not a finite voltage; nothing was sent")
+        blocks = _CodeBlocks(u, self._info.max_block, self._v0, self._inv_vlsb, self._cmax)
         try:
             replies = self._link.stream_blocks(blocks, self._truth)
         except FaultError as e:
@@ -407,6 +444,8 @@ class Bridge:
         """Answer the last sample with ``u_v``; it is applied at the next tick, whose sample returns."""
         if self._phase != _SERVO:
             self._require("servo_step", _SERVO)
+        if not -1e6 < u_v < 1e6:                 # NaN and inf fail this too
+            raise DataError(f"servo_step(u_v={u_v!r}): not a finite voltage; the output holds its last value")
         c = int(round((u_v - self._v0) * self._inv_vlsb))
         if c < 0:
             c = 0
@@ -421,8 +460,10 @@ class Bridge:
         self._tick = tick
         if self._truth:
             self._last_true = truth
-            return ServoSample(tick, self._um0 + adc * self._umlsb, self._v0 + applied * self._vlsb, flags, truth)
-        return ServoSample(tick, self._um0 + adc * self._umlsb, self._v0 + applied * self._vlsb, flags, None)
+        else:
+            truth = None
+        return _new_tuple(ServoSample, (tick, self._um0 + adc * self._umlsb, self._v0 + applied * self._vlsb,
+                                        flags, truth))
 
     def _sample(self, s: tuple[int, int, int, int, float]) -> ServoSample:
         tick, adc, applied, flags, truth = s

@@ -7,9 +7,11 @@ wrong sequence number is a stale answer to an earlier request and is dropped and
 
 from __future__ import annotations
 
+import math
+import struct
 import time
 from collections import deque
-from typing import Protocol
+from typing import Any, Callable, Protocol, Sequence
 
 import numpy as np
 
@@ -24,6 +26,32 @@ _SERVO_OUT = m.SERVO_OUT.pack
 _SAMPLE = m.SAMPLE.unpack
 _SAMPLE_T = m.SAMPLE_TRUTH.unpack
 _NAN = float("nan")
+
+
+def _decoded(fn: Callable[[bytes], Any], payload: bytes, what: str) -> Any:
+    """Decode a reply payload; a wrong size or layout is a ProtocolError naming the message."""
+    try:
+        return fn(payload)
+    except (struct.error, ValueError, UnicodeError) as e:
+        raise ProtocolError(f"{what} malformed ({len(payload)} bytes): {e}") from None
+
+
+def _check_info(i: DeviceInfo) -> None:
+    """A handshake the host cannot work with is a ProtocolError naming the field (§3)."""
+    max_block = (m.MAX_PAYLOAD - m.BLOCK_HEAD.size) // 7
+    checks = {
+        "dac_bits": 1 <= i.dac_bits <= 16, "adc_bits": 1 <= i.adc_bits <= 16,
+        "min_rate_hz": 1 <= i.min_rate_hz <= i.max_rate_hz,
+        "max_block": 1 <= i.max_block <= max_block, "fifo_capacity": i.fifo_capacity >= i.max_block,
+        "dac_v_per_code": math.isfinite(i.dac_v_per_code) and i.dac_v_per_code > 0,
+        "adc_v_per_code": math.isfinite(i.adc_v_per_code) and i.adc_v_per_code > 0,
+        "sensor_um_per_v": math.isfinite(i.sensor_um_per_v) and i.sensor_um_per_v != 0,
+        "dac_v0": math.isfinite(i.dac_v0), "adc_v0": math.isfinite(i.adc_v0),
+        "sensor_um0": math.isfinite(i.sensor_um0),
+    }
+    bad = [k for k, ok in checks.items() if not ok]
+    if bad:
+        raise ProtocolError(f"handshake: the bridge reported unusable {', '.join(bad)}")
 
 
 class Transport(Protocol):
@@ -50,16 +78,16 @@ class FramedLink:
         self.stale_replies = 0       # replies whose seq matched no outstanding request
         self.faults_seen: list[int] = []
         self._closed = False
-        self._tick_ref = 0
+        self._tick_ref: int | None = None
 
     # ------------------------------------------------------------------ low level
-    def _send(self, t: int, payload: bytes = b"") -> int:
+    def _send(self, t: int, payload: bytes = b"", what: str = "") -> int:
         seq = self._seq
         self._seq = (seq + 1) & 0xFF
         try:
             self.t.write(encode_frame(t, seq, payload))
         except BridgeConnectionError as e:
-            raise BridgeConnectionError(self._lost_text(Msg(t).name, str(e))) from e
+            raise BridgeConnectionError(self._lost_text(what or Msg(t).name, str(e))) from e
         return seq
 
     def _next(self, deadline: float, what: str) -> Frame:
@@ -89,7 +117,7 @@ class FramedLink:
                 f"output to the safe {safe_v:.3f} V within {w.safe_ramp_us / 1e6:g} s.")
 
     def _request(self, t: Msg, payload: bytes, expect: Msg, what: str, fault_raises: bool = True) -> Frame:
-        seq = self._send(t, payload)
+        seq = self._send(t, payload, what)
         deadline = time.monotonic() + self.timeout_s
         while True:
             fr = self._next(deadline, what)
@@ -122,20 +150,21 @@ class FramedLink:
         if info.protocol_version >> 8 != PROTOCOL_VERSION >> 8:
             raise ProtocolError(f"handshake: bridge speaks protocol {info.protocol_version >> 8}.x, "
                                 f"host {PROTOCOL_VERSION >> 8}.x")
+        _check_info(info)
         self.info = info
         self.realtime = bool(info.capabilities & Cap.REALTIME)
         return info
 
     def configure(self, c: WireConfig) -> WireConfig:
         fr = self._request(Msg.CONFIGURE, m.encode_config(c), Msg.CONFIG_ACK, "configure", False)
-        applied = m.decode_config(fr.payload)
+        applied = _decoded(m.decode_config, fr.payload, "configure: CONFIG_ACK")
         self._wire = applied
         self._truth = bool(applied.flags & m.ConfigFlag.REPORT_TRUTH)
         return applied
 
     def _cmd(self, t: Msg, what: str, fault_raises: bool = True) -> int:
         fr = self._request(t, b"", Msg.ACK, what, fault_raises)
-        return m.ACK.unpack(fr.payload)[1]
+        return _decoded(m.ACK.unpack, fr.payload, f"{what}: ACK")[1]
 
     def arm(self) -> int:
         return self._cmd(Msg.ARM, "arm")
@@ -151,7 +180,7 @@ class FramedLink:
 
     def status(self) -> m.Status:
         fr = self._request(Msg.STATUS_REQ, b"", Msg.STATUS, "status", False)
-        return m.decode_status(fr.payload)
+        return _decoded(m.decode_status, fr.payload, "status: STATUS")
 
     def ping(self, payload: bytes = b"") -> bytes:
         return self._request(Msg.PING, payload, Msg.PONG, "ping", False).payload
@@ -165,7 +194,7 @@ class FramedLink:
             self.t.close()
 
     # ------------------------------------------------------------------ streaming
-    def stream_blocks(self, blocks: list[np.ndarray], truth: bool) -> list[BlockReplyArrays]:
+    def stream_blocks(self, blocks: Sequence[np.ndarray], truth: bool) -> list[BlockReplyArrays]:
         assert self.info is not None
         cap = self.info.fifo_capacity
         window = 4 if self.realtime else 2
@@ -173,15 +202,16 @@ class FramedLink:
         level = 0
         out: list[BlockReplyArrays] = []
         i, nb = 0, len(blocks)
-        while i < nb or inflight:
-            while i < nb and len(inflight) < window and level + len(blocks[i]) <= cap:
-                b = blocks[i]
+        b = blocks[0] if nb else None              # the next block to send (converted once)
+        while b is not None or inflight:
+            while b is not None and len(inflight) < window and level + len(b) <= cap:
                 payload = m.STREAM_HEAD.pack(self._block_id, len(b), StreamFlag.LAST if i == nb - 1 else 0) \
                     + b.astype("<u2").tobytes()
                 self._block_id = (self._block_id + 1) & 0xFFFFFFFF
-                inflight.append((self._send(Msg.STREAM, payload), len(b)))
+                inflight.append((self._send(Msg.STREAM, payload, "stream"), len(b)))
                 level += len(b)
                 i += 1
+                b = blocks[i] if i < nb else None
             seq, n = inflight[0]
             deadline = time.monotonic() + self.timeout_s + (n / self._rate() if self.realtime else 0.0)
             while True:
@@ -195,14 +225,14 @@ class FramedLink:
             level -= n
             try:
                 r = m.decode_block(fr.payload, truth)
-            except ValueError as e:
+            except (ValueError, struct.error) as e:
                 raise ProtocolError(f"stream: malformed BLOCK: {e}") from e
             if r.flags and len(r.flags) != n:
                 raise ProtocolError(f"stream: BLOCK has {len(r.flags)} samples, block sent had {n}")
             tr = None if r.truth is None else np.frombuffer(r.truth, dtype="<f4")
             if tr is not None and len(tr):
                 self._last_truth = float(tr[-1])
-            out.append(BlockReplyArrays(r.first_tick, r.fifo_level, np.frombuffer(r.adc_codes, dtype="<u2"),
+            out.append(BlockReplyArrays(self._unwrap(r.first_tick, self._tick_ref), r.fifo_level, np.frombuffer(r.adc_codes, dtype="<u2"),
                                         np.frombuffer(r.flags, dtype=np.uint8), tr))
         return out
 
@@ -210,26 +240,34 @@ class FramedLink:
         return float(self._wire.sample_rate_hz) if self._wire else 1.0
 
     # ------------------------------------------------------------------ servo
-    def _decode_sample(self, p: bytes, ref: int) -> tuple[int, int, int, int, float]:
-        if self._truth:
-            t32, adc, applied, flags, truth = _SAMPLE_T(p)
-            self._last_truth = truth
+    def _decode_sample(self, p: bytes, ref: int | None) -> tuple[int, int, int, int, float]:
+        try:
+            if self._truth:
+                t32, adc, applied, flags, truth = _SAMPLE_T(p)
+                self._last_truth = truth
+            else:
+                t32, adc, applied, flags = _SAMPLE(p)
+                truth = _NAN
+        except struct.error:
+            raise ProtocolError(f"servo: malformed SAMPLE ({len(p)} bytes)") from None
+        return self._unwrap(t32, ref), adc, applied, flags, truth
+
+    def _unwrap(self, t32: int, ref: int | None) -> int:
+        """Wire ticks are u32: extend them to the device's full count around the last one seen."""
+        if ref is None:
+            tick = t32
         else:
-            t32, adc, applied, flags = _SAMPLE(p)
-            truth = _NAN
-        d = (t32 - ref) & 0xFFFFFFFF
-        if d >= 0x80000000:
-            d -= 0x100000000
-        tick = ref + d
+            d = (t32 - ref) & 0xFFFFFFFF
+            tick = ref + (d - 0x100000000 if d >= 0x80000000 else d)
         self._tick_ref = tick
-        return tick, adc, applied, flags, truth
+        return tick
 
     def servo_begin(self) -> tuple[int, int, int, int, float]:
         fr = self._request(Msg.SERVO_BEGIN, b"", Msg.SAMPLE, "servo_begin")
         return self._decode_sample(fr.payload, self._tick_ref)
 
     def servo_out(self, tick: int, code: int) -> tuple[int, int, int, int, float]:
-        seq = self._send(Msg.SERVO_OUT, _SERVO_OUT(tick & 0xFFFFFFFF, code))
+        seq = self._send(Msg.SERVO_OUT, _SERVO_OUT(tick & 0xFFFFFFFF, code), "servo_step")
         deadline = time.monotonic() + self.timeout_s
         while True:
             fr = self._next(deadline, "servo_step")
@@ -245,6 +283,10 @@ class FramedLink:
             data = self.t.read(0.0)
             if data:
                 self._frames.extend(self.dec.feed(data))
-            while self._frames and self._frames[0].msg_type == Msg.SAMPLE:
-                s = self._decode_sample(self._frames.popleft().payload, s[0])
+            while self._frames:
+                fr = self._frames.popleft()
+                if fr.msg_type == Msg.SAMPLE:
+                    s = self._decode_sample(fr.payload, s[0])
+                else:
+                    self._other(fr, seq, "servo_step", True)
         return s

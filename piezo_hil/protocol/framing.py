@@ -22,15 +22,23 @@ MAX_PACKET = MAX_PAYLOAD + OVERHEAD
 # COBS adds one byte per 254 bytes (and one at the start); plus the delimiter.
 MAX_ENCODED = MAX_PACKET + MAX_PACKET // 254 + 2
 
-_pack_header = HEADER.pack_into
+_pack_header = HEADER.pack
+_pack_crc = CRC.pack
 _unpack_header = HEADER.unpack_from
+_unpack_crc = CRC.unpack_from
 _crc32 = zlib.crc32
 
 
-def cobs_encode(data: bytes) -> bytes:
+_BYTE = [bytes((i,)) for i in range(256)]
+
+
+def py_cobs_encode(data: bytes) -> bytes:
     """Consistent-overhead byte stuffing (canonical form: no trailing 0x01 after a full group)."""
-    out = bytearray()
     parts = bytes(data).split(b"\x00")
+    if len(data) < 254:
+        # no part can reach a full 254-byte group: each is (length + 1) then its bytes
+        return b"".join([_BYTE[len(p) + 1] + p for p in parts])
+    out = bytearray()
     last = len(parts) - 1
     for i, part in enumerate(parts):
         n = len(part)
@@ -46,15 +54,27 @@ def cobs_encode(data: bytes) -> bytes:
     return bytes(out)
 
 
-def cobs_decode(enc: bytes) -> bytes:
-    """Inverse of :func:`cobs_encode`. Raises ValueError on a zero byte or a truncated group."""
+def py_cobs_decode(enc: bytes) -> bytes:
+    """Inverse of :func:`py_cobs_encode`. Raises ValueError on a zero byte or a truncated group."""
+    n = len(enc)
+    if b"\x00" in enc:
+        raise ValueError("COBS frame contains a 0x00 byte")
+    if b"\xff" not in enc:
+        # no full groups: every group but the last ends in an implied zero
+        groups = []
+        add = groups.append
+        i = 0
+        while i < n:
+            end = i + enc[i]
+            add(enc[i + 1:end])
+            i = end
+        if i > n:
+            raise ValueError(f"COBS frame truncated: last group needs {i - n} more bytes")
+        return b"\x00".join(groups)
     out = bytearray()
     i = 0
-    n = len(enc)
     while i < n:
         c = enc[i]
-        if c == 0:
-            raise ValueError("COBS group code 0x00 inside a frame")
         end = i + c
         if end > n:
             raise ValueError(f"COBS group at offset {i} needs {c - 1} bytes, frame has {n - i - 1}")
@@ -65,13 +85,31 @@ def cobs_decode(enc: bytes) -> bytes:
     return bytes(out)
 
 
+try:  # the `cobs` package's C extension gives the same bytes (checked in the tests), ~15x faster
+    from cobs import cobs as _cobs_c
+
+    def _c_decode(enc: bytes) -> bytes:
+        try:
+            return _cobs_c.decode(enc)
+        except _cobs_c.DecodeError as exc:
+            raise ValueError(f"COBS: {exc}") from None
+
+    cobs_encode = _cobs_c.encode
+    cobs_decode = _c_decode
+    COBS_IMPLEMENTATION = "cobs (C extension)"
+except ImportError:  # pragma: no cover - depends on the environment
+    cobs_encode = py_cobs_encode
+    cobs_decode = py_cobs_decode
+    COBS_IMPLEMENTATION = "pure Python"
+
+
 def encode_packet(msg_type: int, seq: int, payload: bytes = b"") -> bytes:
     """Header + payload + CRC, before byte stuffing."""
     n = len(payload)
     if n > MAX_PAYLOAD:
         raise ValueError(f"payload of {n} bytes exceeds MAX_PAYLOAD={MAX_PAYLOAD}")
-    body = HEADER.pack(msg_type, seq & 0xFF, n) + payload
-    return body + CRC.pack(_crc32(body))
+    body = _pack_header(msg_type, seq & 0xFF, n) + payload
+    return body + _pack_crc(_crc32(body))
 
 
 def encode_frame(msg_type: int, seq: int, payload: bytes = b"") -> bytes:
@@ -103,10 +141,12 @@ def decode_packet(packet: bytes) -> Frame:
     msg_type, seq, length = _unpack_header(packet, 0)
     if length != n - OVERHEAD or length > MAX_PAYLOAD:
         raise ValueError(BAD_LENGTH)
-    (crc,) = CRC.unpack_from(packet, n - 4)
-    if crc != _crc32(packet[:n - 4]):
+    if _unpack_crc(packet, n - 4)[0] != _crc32(memoryview(packet)[:n - 4]):
         raise ValueError(BAD_CRC)
-    return Frame(msg_type, seq, packet[HEADER_SIZE:n - 4])
+    return _new_tuple(Frame, (msg_type, seq, packet[HEADER_SIZE:n - 4]))
+
+
+_new_tuple = tuple.__new__
 
 
 @dataclass
@@ -143,6 +183,18 @@ class FrameDecoder:
         self.last_error = ""
 
     def feed(self, data: bytes) -> list[Frame]:
+        n = len(data)
+        if (n > 1 and data.find(b"\x00") == n - 1 and not self._buf and not self._discarding
+                and n <= MAX_ENCODED + 1):
+            # the usual case: exactly one whole frame
+            try:
+                fr = decode_packet(cobs_decode(data[:-1]))
+            except ValueError as exc:
+                reason = str(exc)
+                self._drop(reason if reason in _REASONS else BAD_FRAMING)
+                return []
+            self.counts.good += 1
+            return [fr]
         frames: list[Frame] = []
         buf = self._buf
         start = 0

@@ -11,6 +11,8 @@ import struct
 from dataclasses import astuple, dataclass
 from enum import IntEnum, IntFlag
 
+from piezo_hil.protocol.framing import MAX_PAYLOAD
+
 
 class Msg(IntEnum):
     """Message types. Host → device below 0x80; device → host from 0x80."""
@@ -87,7 +89,7 @@ class SampleFlag(IntFlag):
     SATURATED = 0x04     # the ADC was at an end of its range
     MISSED = 0x08        # servo deadline missed: last output held
     UNDERRUN = 0x10      # streaming FIFO empty: last output held
-    SAFE_RAMP = 0x20     # output under the safety ramp (fault or disarm)
+    # bits 5..7 reserved (0)
 
 
 class Cap(IntFlag):
