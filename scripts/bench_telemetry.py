@@ -125,12 +125,12 @@ def _proc_cpu(pid: int) -> float:
 
 
 def calibrate(target_us: float) -> int:
-    for inner in range(1, 40):
-        loop = Loop(inner)
-        dt, _ = run_loop(loop, 5000, None)
-        if dt / 5000 * 1e6 >= target_us:
+    """Controller passes for a bare tick of ``target_us`` of CPU time (wall time varies with load)."""
+    for inner in range(1, 60):
+        run_loop(Loop(inner), 10_000, None)
+        if _CPU[0] / 10_000 * 1e6 >= target_us:
             return inner
-    return 40
+    return 60
 
 
 def make_publisher(kind: str, tmp: Path) -> Any:
@@ -285,7 +285,9 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as d:
         tmp = Path(d)
         loop_us = run_loop(Loop(inner), 20_000, None)[0] / 20_000 * 1e6
-        print(f"bench_telemetry: tick = {inner} controller passes, {loop_us:.1f} µs bare (target {a.tick_us} µs);"
+        cpu_us = _CPU[0] / 20_000 * 1e6
+        print(f"bench_telemetry: tick = {inner} controller passes, {cpu_us:.1f} µs CPU, {loop_us:.1f} µs wall bare"
+              f" (target {a.tick_us} µs CPU);"
               f" {os.cpu_count()} cores, load {os.getloadavg()[0]:.2f}")
         overhead(a.ticks, a.reps, inner, tmp)
         sustained(a.paced_s, inner, tmp)
