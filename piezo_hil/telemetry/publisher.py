@@ -10,7 +10,7 @@ counted, and the sink is told about the gap so it can write the loss into its re
 loss per sink.
 
 With ``Publisher(..., process=True)`` the sink workers run in a host process instead
-(``python -m piezo_hil.telemetry._host``): each batch is pickled into a non-blocking pipe, so
+(``python -m piezo_hil.telemetry._host``): each batch goes as float64 rows into a non-blocking pipe, so
 the sinks' work never competes with the loop for the interpreter lock.
 """
 
@@ -594,10 +594,10 @@ class Publisher:
 
 # --- sinks in their own process -------------------------------------------------------------
 # Frames on the data pipe: uint32 length, one kind byte, payload.
-#   b"L": pickled (first_index, [row tuples])
+#   b"N": <QI first_index, n> + n rows of float64
 #   b"P": a pickled control object: first (factories, queue_samples, poll_s), then
 #         ("begin", RunInfo), Event, ("close", samples, events, duration_s, timeout_s), ("quit",)
-_F_ROWS, _F_PICKLE = b"L", b"P"
+_F_ROWS, _F_PICKLE = b"N", b"P"
 _F_SETPIPE_SZ = 1031  # fcntl command (Linux)
 
 
@@ -665,9 +665,11 @@ class _HostLink:
 
     # called from the loop's thread
     def offer(self, batch: _Batch) -> None:
-        # pickle is the cheapest correct serialisation of a list of float tuples here (about 2/3 of
-        # np.fromiter's cost; marshal is a little faster but turns numpy scalars into bytes)
-        frame = _frame(_F_ROWS, pickle.dumps((batch.first_index, batch.rows), protocol=5))
+        # one C pass over the rows. Pickling the list is ~20 % cheaper for plain floats but ~15x
+        # dearer when values are numpy scalars (a y_d taken from an array); marshal turns those
+        # into bytes. np.fromiter takes both at the same cost.
+        arr = np.fromiter(itertools.chain.from_iterable(batch.rows), np.float64)
+        frame = _frame(_F_ROWS, struct.pack("<QI", batch.first_index, batch.n) + arr.tobytes())
         if self._pending_bytes + len(frame) > self._cap:
             return  # dropped: the host sees the index gap, counts and records it
         self._push(frame)
@@ -771,8 +773,10 @@ def _host_main() -> None:
             payload = bytes(buf[off + 5 : off + 5 + n])
             off += 5 + n
             if kind == _F_ROWS and workers is not None:
-                first, rows = pickle.loads(payload)
-                batch = _Batch(first, len(rows), rows)
+                first, cnt = struct.unpack_from("<QI", payload)
+                arr = np.frombuffer(payload, np.float64, offset=12).reshape(cnt, width)
+                arr.flags.writeable = False
+                batch = _Batch(first, cnt, arr, arr)
             elif kind == _F_PICKLE:
                 obj = pickle.loads(payload)
                 if not started:
