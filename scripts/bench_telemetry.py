@@ -5,8 +5,9 @@
    parameter estimates, about 10-20 µs of Python) run with recording off, with the
    NullRecorder, with the MCAP sink, the Rerun sink (saving an .rrd) and both. Repetitions
    are interleaved (off, mcap, rerun, both, off, ...) so that machine load hits all alike.
-2. Sustained rate: the same loop paced at 50 kHz wall clock for a few seconds, both sinks on,
-   15 fields per sample: samples produced, lost, and the late-tick fraction.
+2. Sustained rate: the loop (lightest tick) paced at 50 kHz wall clock for a few seconds, both
+   sinks on, 15 fields per sample: samples produced, lost, and the late-tick fraction; and an
+   end-to-end rate: samples recorded as fast as possible, timed until every sink wrote them.
 3. Sink capacity: how many samples/s each sink's worker can write (blocks fed directly).
 
 Usage: PYTHONPATH=. python scripts/bench_telemetry.py [--ticks 100000] [--reps 3] [--paced-s 5]
@@ -290,7 +291,7 @@ def main() -> None:
               f" (target {a.tick_us} µs CPU);"
               f" {os.cpu_count()} cores, load {os.getloadavg()[0]:.2f}")
         overhead(a.ticks, a.reps, inner, tmp)
-        sustained(a.paced_s, inner, tmp)
+        sustained(a.paced_s, 1, tmp)  # the lightest tick, so that the loop itself can keep 50 kHz
         end_to_end(tmp)
         capacity(tmp)
 
