@@ -15,7 +15,9 @@ from __future__ import annotations
 
 import json
 import math
+import socket
 import time
+import urllib.parse
 from pathlib import Path
 from typing import Any
 
@@ -85,6 +87,7 @@ class RerunSink:
         loop_rate_hz: float = 1_000.0,
         send_interval_s: float = 0.1,
         queue_samples: int | None = None,
+        flush_timeout_s: float = 5.0,
     ) -> None:
         if save is None and connect_url is None and not spawn:
             raise ConfigError("rerun sink needs a destination: save=PATH.rrd, connect_url=URL or spawn=True")
@@ -98,6 +101,7 @@ class RerunSink:
         self._max_rate_hz = max_rate_hz
         self._loop_rate_hz = loop_rate_hz
         self._send_interval_s = send_interval_s
+        self._flush_timeout_s = flush_timeout_s
         if queue_samples is not None:
             self.queue_samples = queue_samples
         self._pending: list[SampleBlock] = []
@@ -110,7 +114,18 @@ class RerunSink:
     def path(self) -> str | None:
         return str(self._save) if self._save is not None else None
 
+    def _check_reachable(self, url: str) -> None:
+        """The SDK only logs an unreachable server and drops the data: refuse it up front instead."""
+        u = urllib.parse.urlparse(url.replace("rerun+", "", 1))
+        host, port = u.hostname or "127.0.0.1", u.port or 9876
+        try:
+            socket.create_connection((host, port), timeout=2.0).close()
+        except OSError as exc:
+            raise ConnectionError(f"no Rerun viewer or server at {url} ({exc}); start one with `rerun`") from exc
+
     def open_run(self, info: RunInfo) -> None:
+        if self._url is not None:
+            self._check_reachable(self._url)
         self._info = info
         self._layout: SampleLayout = info.layout
         self._clock = RunClock(1.0 / info.sample_rate_hz if info.sample_rate_hz else 0.0)
@@ -240,7 +255,7 @@ class RerunSink:
             f"{summary.lost_by_sink}" + (f", sink errors {summary.sink_errors}" if summary.sink_errors else "")
         )
         self._text(getattr(self, "_t_last", 0.0), text, "WARN" if summary.lost or summary.sink_errors else "INFO")
-        rec.flush()
+        rec.flush(timeout_sec=self._flush_timeout_s)  # a viewer that went away must not hang the run's end
         rec.disconnect()
         self._rec = None
 

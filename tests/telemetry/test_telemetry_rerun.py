@@ -144,6 +144,17 @@ def test_live_run_reaches_a_headless_rerun_server(tmp_path: Path) -> None:
     assert got["/events"][1][-1].startswith("[run.end] 20000 samples")
 
 
+def test_an_unreachable_viewer_is_a_sink_error_not_a_silent_loss() -> None:
+    port = _free_port()  # nothing listens there
+    pub = Publisher([functools.partial(RerunSink, connect_url=f"rerun+http://127.0.0.1:{port}/proxy")])
+    rec = pub.begin_run("x")
+    for i in range(3000):
+        rec.sample(i * 1e-3, 0.0, 0.0, None, 0.0, 0.0)
+    s = rec.close()
+    assert "no Rerun viewer or server at" in s.sink_errors["rerun"]
+    assert s.lost == 3000
+
+
 def test_rerun_sink_needs_a_destination() -> None:
     with pytest.raises(ConfigError, match="needs a destination"):
         RerunSink()
