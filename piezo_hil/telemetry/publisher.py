@@ -451,11 +451,15 @@ class Recorder:
                     raise DataError(f"theta block has shape {th.shape}, expected ({n}, {len(lay.theta_names)})")
                 mat[:, base2 : base2 + th.shape[1]] = th
         self._handoff(None)  # keep order: pending samples first
+        mat.flags.writeable = False
         step = self._batch_size
-        for i in range(0, n, step):
-            chunk = [tuple(r) for r in mat[i : i + step].tolist()]
-            self._rows.extend(chunk)
-            self._handoff(None)
+        for i in range(0, n, step):  # the array goes as it is: no per-sample Python objects
+            part = mat[i : i + step]
+            batch = _Batch(self._next_index, part.shape[0], part, part)
+            self._next_index += batch.n
+            self._t_last = float(part[-1, 0])
+            for w in self._workers:
+                w.offer(batch)
 
     def event(self, kind: str, message: str, **fields: Any) -> None:
         """Record an event at the time of the latest sample (or ``t_s=`` given as a field)."""
@@ -668,7 +672,9 @@ class _HostLink:
         # one C pass over the rows. Pickling the list is ~20 % cheaper for plain floats but ~15x
         # dearer when values are numpy scalars (a y_d taken from an array); marshal turns those
         # into bytes. np.fromiter takes both at the same cost.
-        arr = np.fromiter(itertools.chain.from_iterable(batch.rows), np.float64)
+        arr = batch.array
+        if arr is None:
+            arr = np.fromiter(itertools.chain.from_iterable(batch.rows), np.float64)
         frame = _frame(_F_ROWS, struct.pack("<QI", batch.first_index, batch.n) + arr.tobytes())
         if self._pending_bytes + len(frame) > self._cap:
             return  # dropped: the host sees the index gap, counts and records it
