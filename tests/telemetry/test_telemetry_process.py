@@ -121,3 +121,18 @@ def test_host_finishes_the_file_when_the_loop_process_is_killed(tmp_path: Path) 
     assert run.n > 20_000 and np.array_equal(run.index, np.arange(run.n))
     assert np.array_equal(run.u_v, np.arange(run.n, dtype=float))
     assert run.summary["samples"] == run.n
+
+
+def test_process_mode_keeps_samples_and_blocks_in_order(tmp_path: Path) -> None:
+    with Publisher([functools.partial(McapSink, tmp_path)], process=True, batch_size=300) as pub:
+        rec = pub.begin_run("mixed", theta_names=("b",))
+        for i in range(1000):
+            rec.sample(i * 1e-4, float(i), 0.0, None, 0.0, 0.0, (), (0.0,), 0)
+        t = (1000 + np.arange(2500)) * 1e-4
+        rec.block(t, np.arange(1000, 3500, dtype=float), np.zeros(2500), theta={"b": np.ones(2500)})
+        for i in range(3500, 4000):
+            rec.sample(i * 1e-4, float(i), 0.0, None, 0.0, 0.0, (), (0.0,), 0)
+        s = rec.close()
+    run = load_run(s.path)
+    assert np.array_equal(run.index, np.arange(4000)) and np.array_equal(run.u_v, np.arange(4000.0))
+    assert (run.theta["b"][1000:3500] == 1).all() and (run.theta["b"][3500:] == 0).all()
