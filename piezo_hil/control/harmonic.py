@@ -1,0 +1,117 @@
+"""ARC with harmonic basis functions (thesis chapter 4).
+
+The lumped hysteretic term of eq. 4.4 is approximated by a finite Fourier series
+(eq. 4.5) - of time, Phi_d = [1, cos nωt, sin nωt, ...] (§4.3) - or of the absolute
+displacement s(t) = ∫|ẏd| dt (eq. 4.25, §4.6). The constant term is the fourth
+parameter theta4 the chapter-3 regressor already has; these bases add the cos/sin
+pairs, so theta = [theta1, theta2, theta3, A0/2, A_n1, B_n1, A_n2, B_n2, ...].
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+from piezo_hil.control.arc import ARC, ARCConfig
+from piezo_hil.errors import ConfigError
+
+TWO_PI = 2.0 * math.pi
+
+
+def _check_harmonics(harmonics: Sequence[int]) -> tuple[int, ...]:
+    hs = tuple(int(n) for n in harmonics)
+    if not hs or any(n < 1 for n in hs) or len(set(hs)) != len(hs):
+        raise ConfigError(f"harmonics must be distinct positive integers, got {list(harmonics)}")
+    return hs
+
+
+class TimeHarmonics:
+    """cos(n ω t), sin(n ω t) for the configured n (default 1, 3, 5; §4.5.1).
+
+    Time starts at 0 on ``reset`` and advances by dt on every call; the phase is
+    kept wrapped to [0, 2π) so that long runs keep full precision.
+    """
+
+    def __init__(self, freq_hz: float, harmonics: Sequence[int] = (1, 3, 5)) -> None:
+        if not freq_hz > 0.0:
+            raise ConfigError(f"TimeHarmonics: freq_hz={freq_hz} must be > 0")
+        self.freq_hz = float(freq_hz)
+        self.harmonics = _check_harmonics(harmonics)
+        self.names: tuple[str, ...] = tuple(f"{ab}{n}" for n in self.harmonics for ab in ("A", "B"))
+        self._w = TWO_PI * self.freq_hz
+        self._phase = 0.0
+
+    def reset(self) -> None:
+        self._phase = 0.0
+
+    def values(self, yd_um: float, yd_dot_um_s: float, dt_s: float) -> list[float]:
+        ph = self._phase
+        out: list[float] = []
+        for n in self.harmonics:
+            a = n * ph
+            out.append(math.cos(a))
+            out.append(math.sin(a))
+        ph += self._w * dt_s
+        if ph >= TWO_PI:
+            ph -= TWO_PI
+        self._phase = ph
+        return out
+
+
+class DisplacementHarmonics:
+    """cos(n ω_s s), sin(n ω_s s) with s(t) = ∫|ẏd| dt the absolute displacement (§4.6).
+
+    ``period_um`` is the period in s: one cycle of a periodic trajectory of span L
+    travels s = 2L, so for the thesis's 9 µm sine the fundamental is period_um = 18.
+    """
+
+    def __init__(self, period_um: float, harmonics: Sequence[int] = (1,)) -> None:
+        if not period_um > 0.0:
+            raise ConfigError(f"DisplacementHarmonics: period_um={period_um} must be > 0")
+        self.period_um = float(period_um)
+        self.harmonics = _check_harmonics(harmonics)
+        self.names: tuple[str, ...] = tuple(f"{ab}s{n}" for n in self.harmonics for ab in ("A", "B"))
+        self._ws = TWO_PI / self.period_um
+        self._phase = 0.0
+
+    def reset(self) -> None:
+        self._phase = 0.0
+
+    def values(self, yd_um: float, yd_dot_um_s: float, dt_s: float) -> list[float]:
+        ph = self._phase
+        out: list[float] = []
+        for n in self.harmonics:
+            a = n * ph
+            out.append(math.cos(a))
+            out.append(math.sin(a))
+        ph += self._ws * abs(yd_dot_um_s) * dt_s   # s += |ẏd| dt  (eq. 4.25)
+        if ph >= TWO_PI:
+            ph -= TWO_PI
+        self._phase = ph
+        return out
+
+
+def time_harmonic_config(harmonics: Sequence[int] = (1, 3, 5), **changes: object) -> ARCConfig:
+    """Chapter 4's settings (§4.5.1) for the given harmonics, with optional overrides."""
+    cfg = ARCConfig.thesis_ch4(harmonics)
+    return cfg.with_(**changes) if changes else cfg
+
+
+def arc_time_harmonics(freq_hz: float, harmonics: Sequence[int] = (1, 3, 5),
+                       cfg: ARCConfig | None = None) -> ARC:
+    """ARC with harmonics of time (§4.3) at the trajectory's fundamental ``freq_hz``."""
+    basis = TimeHarmonics(freq_hz, harmonics)
+    return ARC(cfg if cfg is not None else ARCConfig.thesis_ch4(basis.harmonics), basis)
+
+
+def arc_displacement_harmonics(period_um: float, harmonics: Sequence[int] = (1,),
+                               cfg: ARCConfig | None = None) -> ARC:
+    """ARC with harmonics of absolute displacement (§4.6); by default the first only."""
+    basis = DisplacementHarmonics(period_um, harmonics)
+    if cfg is None:
+        m = len(basis.harmonics)
+        base = ARCConfig.thesis_ch4(tuple(range(1, m + 1)))
+        # for a single harmonic keep its amplitude bounds at ±500 as the thesis's first pair
+        cfg = base.with_(theta_min=base.theta_min[:4] + (-500.0,) * (2 * m),
+                         theta_max=base.theta_max[:4] + (500.0,) * (2 * m))
+    return ARC(cfg, basis)

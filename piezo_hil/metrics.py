@@ -1,0 +1,72 @@
+"""Tracking performance indices (§3.4.3) and Table 3.3's max error % / MSE.
+
+    L2[e] = sqrt(1/Tf ∫ e² dt)      (I1, RMS error over the run)
+    e_M   = max |e|                 (I2, transient)
+    e_F   = max |e| over the last two periods   (I3, final accuracy)
+    max error % = e_M / range · 100,  MSE = mean(e²)   (Table 3.3, µm²)
+
+with e = y - y_d. Computed on the measured position, and - on the twin - also on the
+true position (``tracking_metrics_pair``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import numpy as np
+from numpy.typing import ArrayLike
+
+from piezo_hil.errors import DataError
+
+
+@dataclass(frozen=True)
+class TrackingMetrics:
+    e_M_nm: float
+    L2_nm: float
+    e_F_nm: float
+    max_error_pct: float
+    mse_um2: float
+    range_um: float
+
+    def as_dict(self) -> dict[str, float]:
+        return asdict(self)
+
+
+def tracking_metrics(t_s: ArrayLike, y_um: ArrayLike, yd_um: ArrayLike, period_s: float | None,
+                     range_um: float | None = None) -> TrackingMetrics:
+    """Indices of §3.4.3 on uniformly or non-uniformly sampled data.
+
+    ``period_s=None`` (aperiodic) takes e_F over the last 10 % of the run. ``range_um`` defaults
+    to the span of y_d.
+    """
+    t = np.asarray(t_s, dtype=float)
+    y = np.asarray(y_um, dtype=float)
+    yd = np.asarray(yd_um, dtype=float)
+    if not (t.shape == y.shape == yd.shape) or t.ndim != 1 or t.size < 2:
+        raise DataError(f"metrics: t, y, y_d must be 1-D of one length >= 2, got {t.shape}, {y.shape}, {yd.shape}")
+    if not (np.all(np.isfinite(y)) and np.all(np.isfinite(yd))):
+        raise DataError("metrics: y or y_d contains NaN or infinite values")
+    e = y - yd
+    Tf = float(t[-1] - t[0])
+    if Tf <= 0.0:
+        raise DataError("metrics: the run has zero duration")
+    if period_s is not None and 2.0 * period_s > Tf:
+        raise DataError(f"metrics: the run ({Tf:g} s) is shorter than two periods ({2 * period_s:g} s)")
+    l2 = float(np.sqrt(np.trapezoid(e * e, t) / Tf))
+    em = float(np.max(np.abs(e)))
+    t_final = t[-1] - (2.0 * period_s if period_s is not None else 0.1 * Tf)
+    ef = float(np.max(np.abs(e[t >= t_final - 1e-12])))
+    rng = float(np.ptp(yd)) if range_um is None else float(range_um)
+    pct = 100.0 * em / rng if rng > 0.0 else float("nan")
+    mse = float(np.mean(e * e))
+    return TrackingMetrics(em * 1e3, l2 * 1e3, ef * 1e3, pct, mse, rng)
+
+
+def tracking_metrics_pair(t_s: ArrayLike, y_meas_um: ArrayLike, y_true_um: ArrayLike | None,
+                          yd_um: ArrayLike, period_s: float | None,
+                          range_um: float | None = None) -> dict[str, TrackingMetrics]:
+    """``{"measured": ..., "true": ...}`` (the latter only when the true position is known)."""
+    out = {"measured": tracking_metrics(t_s, y_meas_um, yd_um, period_s, range_um)}
+    if y_true_um is not None:
+        out["true"] = tracking_metrics(t_s, y_true_um, yd_um, period_s, range_um)
+    return out
