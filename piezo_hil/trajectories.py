@@ -276,20 +276,30 @@ class FromSamples(Trajectory):
         if np.any(np.diff(t) <= 0.0):
             bad = int(np.flatnonzero(np.diff(t) <= 0.0)[0]) + 1
             raise DataError(f"trajectory samples: time is not strictly increasing at row {bad} (t={t[bad]} s)")
-        self._spl = make_smoothing_spline(t, y, lam=lam)
+        # fit on a normalised time axis (well conditioned whatever the time scale);
+        # ``lam`` refers to that axis
+        self.t0, self.t1 = float(t[0]), float(t[-1])
+        self._scale = 1.0 / (self.t1 - self.t0)
+        x = (t - self.t0) * self._scale
+        ys = float(np.std(y)) or 1.0
+        self._ym, self._ys = float(np.mean(y)), ys
+        try:
+            self._spl = make_smoothing_spline(x, (y - self._ym) / ys, lam=lam)
+        except (ValueError, np.linalg.LinAlgError) as exc:
+            raise DataError(f"trajectory samples: the smoothing spline cannot be fitted ({exc})") from None
         self._d1 = self._spl.derivative(1)
         self._d2 = self._spl.derivative(2)
-        self.t0, self.t1 = float(t[0]), float(t[-1])
         self.period_s = period_s
         self.name = name
 
     def evaluate(self, t_s: Arr) -> tuple[Arr, Arr, Arr]:
         t = np.asarray(t_s, dtype=float)
-        tc = np.clip(t, self.t0, self.t1)
+        x = (np.clip(t, self.t0, self.t1) - self.t0) * self._scale
         inside = (t >= self.t0) & (t <= self.t1)
-        y = self._spl(tc)
-        yd = np.where(inside, self._d1(tc), 0.0)
-        ydd = np.where(inside, self._d2(tc), 0.0)
+        k = self._scale
+        y = self._ym + self._ys * self._spl(x)
+        yd = np.where(inside, self._ys * k * self._d1(x), 0.0)
+        ydd = np.where(inside, self._ys * k * k * self._d2(x), 0.0)
         return np.asarray(y, dtype=float), np.asarray(yd, dtype=float), np.asarray(ydd, dtype=float)
 
 
