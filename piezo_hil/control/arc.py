@@ -324,13 +324,21 @@ class DisturbanceFeedforward:
     With ``k_lin=None`` the full model output is used.
     """
 
-    def __init__(self, model: HysteresisFeedforward, k_lin: float | None = None) -> None:
+    def __init__(self, model: HysteresisFeedforward, k_lin: float | None = None,
+                 offset_v: float = 0.0) -> None:
         self.model = model
         self._inv_k = 0.0 if k_lin is None else 1.0 / k_lin
+        self._off = float(offset_v)
         self._model_step = model.step
 
+    @classmethod
+    def from_dahl(cls, model: HysteresisFeedforward) -> DisturbanceFeedforward:
+        """For the extended Dahl model (u = u0 + (y - y0)/k + u_h): feeds forward u_h only."""
+        p = model.params  # type: ignore[attr-defined]
+        return cls(model, k_lin=p.k, offset_v=p.u0 - p.y0 / p.k)
+
     def step(self, y_um: float) -> float:
-        return self._model_step(y_um) - y_um * self._inv_k
+        return self._model_step(y_um) - y_um * self._inv_k - self._off
 
 
 FF_TERM_NAMES: tuple[str, ...] = TERM_NAMES + ("u_ff", "x2")
