@@ -2,8 +2,8 @@
 
     res = track(bridge, ctrl, trajectory, rate_hz=50_000, periods=20)
 
-1. (optional, default on) full-loop initialisation (§2.2.3, §3.2.1) played open loop at a
-   low rate: 0 → +10 V → -2 V at 0.1 V/s, hold 10 s, then to the starting input (0 V: "a loop
+1. (optional, default on) full-loop initialisation (§2.2.3, §3.2.1) played open loop at the
+   tracking rate: 0 → +10 V → -2 V at 0.1 V/s, hold 10 s, then to the starting input (0 V: "a loop
    starting from zero input", §3.4.1) at the same rate and a short hold;
 2. the trajectory is anchored at the measured starting position, evaluated on the control
    grid and validated (range, speed) before anything moves;
@@ -69,7 +69,7 @@ class InitConfig:
     hold_s: float = 10.0
     start_v: float = 0.0
     start_hold_s: float = 1.0
-    rate_hz: int = 1000
+    rate_hz: int | None = None       # None: the rate of what follows (see full_loop_initialise)
 
 
 @dataclass
@@ -88,9 +88,9 @@ class TrackResult:
     faults: list[str] = field(default_factory=list)
 
 
-def initialisation_waveform(c: InitConfig) -> np.ndarray:
-    """0 → top → bottom at rate_v_per_s, hold, → start_v, hold; sampled at c.rate_hz."""
-    fs = c.rate_hz
+def initialisation_waveform(c: InitConfig, rate_hz: int) -> np.ndarray:
+    """0 → top → bottom at rate_v_per_s, hold, → start_v, hold; sampled at rate_hz."""
+    fs = rate_hz
     def ramp(a: float, b: float) -> np.ndarray:
         n = max(1, int(round(abs(b - a) / c.rate_v_per_s * fs)))
         return np.linspace(a, b, n + 1)[1:]
@@ -102,30 +102,39 @@ def initialisation_waveform(c: InitConfig) -> np.ndarray:
 
 
 def full_loop_initialise(bridge: Bridge, c: InitConfig = InitConfig(), rec: Any = None,
-                         u_min_v: float = -2.0, u_max_v: float = 10.0) -> float:
+                         u_min_v: float = -2.0, u_max_v: float = 10.0, rate_hz: int | None = None) -> float:
     """Play the initialisation open loop; returns the measured position at the end (µm).
-    The bridge is left configured and disarmed, holding ``c.start_v`` as its safe output."""
+    The bridge is left configured and disarmed, holding ``c.start_v`` as its safe output.
+
+    Run it at the sample rate of the experiment that follows (``c.rate_hz`` or ``rate_hz``):
+    the emulated bridge starts a fresh twin when the sample rate is reconfigured, which
+    would lose the initialised state."""
     rec = rec or _NullRecorder()
-    bridge.configure(BridgeConfig(sample_rate_hz=c.rate_hz, u_min_v=u_min_v, u_max_v=u_max_v,
+    fs = c.rate_hz or rate_hz
+    if fs is None:
+        raise ValueError("full_loop_initialise: give the sample rate (InitConfig.rate_hz or rate_hz)")
+    bridge.configure(BridgeConfig(sample_rate_hz=fs, u_min_v=u_min_v, u_max_v=u_max_v,
                                   safe_v=c.start_v))
-    u = initialisation_waveform(c)
-    rec.event("phase", "full-loop initialisation", samples=int(u.size), rate_hz=c.rate_hz)
+    u = initialisation_waveform(c, fs)
+    rec.event("phase", "full-loop initialisation", samples=int(u.size), rate_hz=fs)
     bridge.arm()
     try:
         res = bridge.stream(u)
     finally:
         bridge.disarm()
-    t = np.arange(u.size) / c.rate_hz
+    t = np.arange(u.size) / fs
     rec.block(t, u, res.y_um, res.true_um)
-    return float(np.mean(res.y_um[-max(1, c.rate_hz // 10):]))
+    return float(np.mean(res.y_um[-max(1, fs // 10):]))
 
 
 def track(bridge: Bridge, ctrl: Controller, trajectory: Trajectory, rate_hz: int = 50_000,
           periods: float = 20.0, duration_s: float | None = None, initialise: InitConfig | None = InitConfig(),
           limits: TrajectoryLimits | None = None, v_max_um_s: float = 20_000.0,
           u_min_v: float = -2.0, u_max_v: float = 10.0, use_filter: bool = True,
-          anchor: bool = True, rec: Any = None) -> TrackResult:
-    """Track ``trajectory`` (relative to the start position when ``anchor``) in servo mode."""
+          anchor: bool = True, anchor_offset_um: float = 0.0, rec: Any = None) -> TrackResult:
+    """Track ``trajectory`` in servo mode. With ``anchor`` it is taken relative to the measured
+    start position plus ``anchor_offset_um`` (the trajectory filter bridges the offset); a
+    margin above a start at the bottom of the range keeps the return leg within the input range."""
     rec = rec or _NullRecorder()
     if duration_s is None:
         if trajectory.period_s is None:
@@ -133,7 +142,7 @@ def track(bridge: Bridge, ctrl: Controller, trajectory: Trajectory, rate_hz: int
         duration_s = periods * trajectory.period_s
     start_v = initialise.start_v if initialise is not None else 0.0
     if initialise is not None:
-        full_loop_initialise(bridge, initialise, rec, u_min_v, u_max_v)
+        full_loop_initialise(bridge, initialise, rec, u_min_v, u_max_v, rate_hz=rate_hz)
     info = bridge.info
     if limits is None:
         lo, hi = info.y_range_um
@@ -146,7 +155,7 @@ def track(bridge: Bridge, ctrl: Controller, trajectory: Trajectory, rate_hz: int
         bridge.disarm()
         raise
     y0 = first.y_um
-    traj = _Shifted(trajectory, y0) if anchor else trajectory
+    traj = _Shifted(trajectory, y0 + anchor_offset_um) if anchor else trajectory
     try:
         ref = check_trajectory(traj, duration_s, rate_hz, limits)
     except Exception:

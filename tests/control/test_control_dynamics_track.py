@@ -16,7 +16,8 @@ from piezo_hil.identification.dynamics import (PhysicalRanges, arc_bounds, arc_c
 from piezo_hil.procedures.track import InitConfig, full_loop_initialise, track
 from piezo_hil.trajectories import Sine
 
-QUICK_INIT = InitConfig(rate_v_per_s=1.0, hold_s=2.0, start_hold_s=0.5)
+# a faster initialisation than the thesis's 0.1 V/s, to keep the tests short
+QUICK_INIT = InitConfig(rate_v_per_s=10.0, hold_s=0.5, start_hold_s=0.2)
 
 
 def test_bounds_from_the_thesis_ranges_reproduce_its_theta_bounds() -> None:
@@ -31,8 +32,8 @@ def test_bounds_from_the_thesis_ranges_reproduce_its_theta_bounds() -> None:
 
 def test_step_fit_finds_the_two_first_order_terms_on_the_twin() -> None:
     b = open_bridge("twin://?seed=2")
-    full_loop_initialise(b, QUICK_INIT)
-    fit, t, y = step_response(b, step_v=2.0)
+    full_loop_initialise(b, QUICK_INIT, rate_hz=50_000)
+    fit, t, y = step_response(b, step_v=2.0, rate_hz=50_000)
     b.close()
     # the thesis's stage: 0.82/(0.000152 s + 1) + 0.18/(0.00236 s + 1), ~1e-4 s delay (§3.2.2)
     assert fit.fast_fraction == pytest.approx(0.82, abs=0.05)
@@ -49,7 +50,7 @@ def test_step_fit_finds_the_two_first_order_terms_on_the_twin() -> None:
 
 def test_frequency_response_shows_the_resonance_and_a_flat_low_band() -> None:
     b = open_bridge("twin://?seed=3")
-    full_loop_initialise(b, QUICK_INIT)
+    full_loop_initialise(b, QUICK_INIT, rate_hz=50_000)
     fr = frequency_response(b, offsets_v=(0.0, 2.0), freqs_hz=(20, 100, 300, 1000, 4800, 5100, 5400, 5800, 6500),
                             settle_s=0.01, measure_s=0.01)
     b.close()
