@@ -42,6 +42,8 @@ class ModelPlant:
         self.t_s = 0.0
         self.u_v = 0.0
         self.xh = 0.0
+        self._dt = -1.0
+        self._a = 0.0
 
     def _d(self, t: float) -> float:
         return self.p.d0 + (self.d_fn(t) if self.d_fn is not None else 0.0)
@@ -59,7 +61,10 @@ class ModelPlant:
     def step(self, u_next_v: float, dt_s: float) -> float:
         """Ramp u to ``u_next_v`` over dt_s; return the measured y (µm) at the end."""
         p = self.p
-        a = math.exp(-dt_s / p.tau_s)
+        if dt_s != self._dt:
+            self._dt = dt_s
+            self._a = math.exp(-dt_s / p.tau_s)
+        a = self._a
         b1 = 1.0 - p.b0
         m = p.ku * (u_next_v - self.u_v) / dt_s
         c = p.ku * self.u_v + self._d(self.t_s)   # d held over the interval

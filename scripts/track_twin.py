@@ -1,0 +1,134 @@
+#!/usr/bin/env python3
+"""Tracking results on the twin, beside the thesis's figures (a first cut of the benchmark).
+
+Each row starts from a fresh twin, a full-loop initialisation at the tracking rate, and
+tracks for 20 periods through the Bridge (twin://). Errors in nm on the measured position
+(what the thesis reports) and on the twin's true position.
+
+    PYTHONPATH=. python scripts/track_twin.py [--init thesis|quick] [--rows NAME,...]
+
+--init thesis: 0 → 10 → -2 V at 0.1 V/s, 10 s hold (slow: minutes at 50 kHz);
+--init quick:  the same at 10 V/s with a 0.5 s hold.
+The sensor-noise floor for e_F is measured the same way: the stage held still after
+initialisation, max |y - mean y| over two periods' worth of samples, mean over windows.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from piezo_hil.control.arc import ARC, ARCConfig
+from piezo_hil.control.harmonic import arc_displacement_harmonics, arc_time_harmonics
+from piezo_hil.control.pid import PID, PIDConfig
+from piezo_hil.control.smc import SlidingModeFF, SMCConfig
+from piezo_hil.hal import BridgeConfig, open_bridge
+from piezo_hil.procedures.track import InitConfig, full_loop_initialise, track
+from piezo_hil.trajectories import PseudoTriangle, Sine, Trajectory
+
+
+@dataclass
+class Row:
+    name: str
+    make: Callable[[], object]
+    traj: Trajectory
+    rate_hz: int
+    thesis: tuple[float | None, float | None, float | None]   # e_M, L2, e_F (nm)
+    start_v: float = 0.0
+    anchor_offset_um: float = 0.0
+
+
+def twin_tuned_harmonics(freq_hz: float) -> ARC:
+    """Time harmonics 1..5 (even ones too: the twin's loop is asymmetric, so 200 Hz dominates
+    the error), slower adaptation (Γ = 4, 4e5, 4e5, 2e6, harmonics 3e5) and k = 6000."""
+    hs = (1, 2, 3, 4, 5)
+    cfg = ARCConfig.thesis_ch4(hs)
+    cfg = cfg.with_(k=6000.0, gamma=(4.0, 4e5, 4e5, 2e6) + (3e5,) * 10,
+                    theta_min=cfg.theta_min[:4] + (-500.0,) * 10, theta_max=cfg.theta_max[:4] + (500.0,) * 10)
+    return arc_time_harmonics(freq_hz, hs, cfg)
+
+
+def displacement_9um() -> ARC:
+    """§4.6 with Γ scaled by (2.4/9)² for the larger regressor (the thesis's Γ is for 2.4 µm)."""
+    s = (2.4 / 9.0) ** 2
+    base = ARCConfig.thesis_ch4((1,))
+    g = base.gamma
+    cfg = base.with_(gamma=(g[0] * s, g[1] * s, g[2] * s, g[3], 2e5, 2e5))
+    return arc_displacement_harmonics(18.0, cfg=cfg)
+
+
+ROWS = [
+    Row("ARC, 2.4 um 100 Hz sine, 50 kHz (Table 3.1)", lambda: ARC(ARCConfig.thesis_ch3()),
+        Sine(2.4, 100.0), 50_000, (50.4, 7.08, 10.3)),
+    Row("ARC + time harmonics 1,3,5, same sine, 10 kHz (§4.5.2)", lambda: arc_time_harmonics(100.0),
+        Sine(2.4, 100.0), 10_000, (33.6, 4.36, 3.07)),
+    Row("  same, harmonics 1..5, twin-tuned", lambda: twin_tuned_harmonics(100.0),
+        Sine(2.4, 100.0), 10_000, (33.6, 4.36, 3.07)),
+    Row("ARC + time harmonics 1,3,5, 50 Hz pseudo-triangle, 10 kHz", lambda: arc_time_harmonics(50.0),
+        PseudoTriangle(2.4, 50.0), 10_000, (None, None, 7.22)),
+    Row("ARC + displacement harmonic 1, 9 um 100 Hz sine, 10 kHz", displacement_9um,
+        Sine(9.0, 100.0), 10_000, (None, None, 23.0), start_v=-2.0, anchor_offset_um=1.5),
+    Row("PID + notch (baseline), 2.4 um 100 Hz sine, 50 kHz", lambda: PID(PIDConfig()),
+        Sine(2.4, 100.0), 50_000, (None, None, None)),
+    Row("SMC + linear inverse (baseline), same, 50 kHz", lambda: SlidingModeFF(SMCConfig(g_um_per_v=1.1)),
+        Sine(2.4, 100.0), 50_000, (None, None, None)),
+]
+
+
+def noise_floor_nm(init: InitConfig, rate_hz: int, period_s: float, seed: int = 1) -> float:
+    b = open_bridge(f"twin://?seed={seed}")
+    full_loop_initialise(b, init, rate_hz=rate_hz)
+    b.configure(BridgeConfig(sample_rate_hz=rate_hz, safe_v=init.start_v))
+    b.arm()
+    y = b.stream(np.full(int(2.0 * rate_hz), init.start_v)).y_um[int(0.5 * rate_hz):]
+    b.disarm()
+    b.close()
+    n = int(round(2 * period_s * rate_hz))
+    w = y[: (y.size // n) * n].reshape(-1, n)
+    w = w - w.mean(axis=1, keepdims=True)   # creep drift is slow: remove each window's mean
+    return float(np.mean(np.max(np.abs(w), axis=1)) * 1e3)
+
+
+def fmt(v: float | None) -> str:
+    return "-" if v is None else f"{v:.3g}"
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--init", choices=("thesis", "quick"), default="quick")
+    ap.add_argument("--rows", default="", help="comma-separated substrings of row names")
+    ap.add_argument("--periods", type=float, default=20.0)
+    a = ap.parse_args()
+    base = InitConfig() if a.init == "thesis" else InitConfig(rate_v_per_s=10.0, hold_s=0.5)
+    print(f"initialisation: {a.init}; {a.periods:g} periods per row; errors in nm")
+    print(f"{'case':58s} | {'thesis e_M / L2 / e_F':22s} | {'measured e_M / L2 / e_F':24s} | {'true e_M / L2 / e_F':22s}")
+    for r in ROWS:
+        if a.rows and not any(s.strip() in r.name for s in a.rows.split(",")):
+            continue
+        init = InitConfig(rate_v_per_s=base.rate_v_per_s, hold_s=base.hold_s, start_v=r.start_v)
+        t0 = time.perf_counter()
+        b = open_bridge("twin://?seed=1")
+        try:
+            res = track(b, r.make(), r.traj, rate_hz=r.rate_hz, periods=a.periods, initialise=init,
+                        anchor_offset_um=r.anchor_offset_um)  # type: ignore[arg-type]
+            m, t = res.metrics["measured"], res.metrics["true"]
+            meas = f"{m.e_M_nm:6.1f} / {m.L2_nm:6.2f} / {m.e_F_nm:6.2f}"
+            true = f"{t.e_M_nm:6.1f} / {t.L2_nm:6.2f} / {t.e_F_nm:6.2f}"
+        except Exception as exc:  # a row that fails is reported, the others still run
+            meas, true = f"failed: {type(exc).__name__}", str(exc)[:40]
+        finally:
+            b.close()
+        th = " / ".join(fmt(v) for v in r.thesis)
+        print(f"{r.name:58s} | {th:22s} | {meas:24s} | {true:22s}  ({time.perf_counter() - t0:.0f} s)", flush=True)
+    for fs in (50_000, 10_000):
+        print(f"sensor-noise floor for e_F at {fs // 1000} kHz (two 100 Hz periods, stage held): "
+              f"{noise_floor_nm(InitConfig(rate_v_per_s=base.rate_v_per_s, hold_s=base.hold_s), fs, 0.01):.2f} nm")
+
+
+if __name__ == "__main__":
+    main()
