@@ -57,8 +57,8 @@ class Notch:
 class PIDConfig:
     """Gains in V/µm (kp), V/(µm·s) (ki), V·s/µm (kd); derivative low-pass in Hz."""
 
-    kp: float = 0.3
-    ki: float = 3000.0
+    kp: float = 0.5
+    ki: float = 10000.0
     kd: float = 0.0
     d_cutoff_hz: float = 2000.0
     notches: tuple[Notch, ...] = (Notch(5600.0, 2000.0),)
