@@ -79,14 +79,14 @@ def test_controller_config_round_trip_and_errors(tmp_path) -> None:  # type: ign
 
 def test_tracking_table_3_1_case_on_the_twin() -> None:
     b = open_bridge("twin://?seed=1")
-    res = track(b, ARC(ARCConfig.thesis_ch3()), Sine(2.4, 100.0), rate_hz=50_000, periods=10,
+    res = track(b, ARC(ARCConfig.thesis_ch3()), Sine(2.4, 100.0), rate_hz=50_000, periods=20,
                 initialise=QUICK_INIT)
     b.close()
     m = res.metrics["measured"]
-    # the thesis: e_M 50.4, L2 7.08, e_F 10.3 nm (20 periods there, 10 here)
+    # the thesis: e_M 50.4, L2 7.08, e_F 10.3 nm; acceptance: within 1.5x of L2 and e_F
     assert m.e_F_nm < 15.5 and m.L2_nm < 10.6
     assert "true" in res.metrics and res.y_true_um is not None
-    assert res.theta.shape == (5000, 4)
+    assert res.theta.shape == (10_000, 4)
     assert res.complete and not res.faults
 
 
