@@ -62,6 +62,48 @@ def displacement_9um() -> ARC:
     return arc_displacement_harmonics(18.0, cfg=cfg)
 
 
+def identified_dahl_params(seed: int = 1):  # type: ignore[no-untyped-def]
+    """The extended Dahl model of this twin, fitted (variable projection) on its major loop
+    -2 → 7 → -2 V at 0.1 V/s after a full-loop initialisation, recorded at 1 kHz."""
+    from piezo_hil.identification.hysteresis import fit_outer_loop, outer_loop
+
+    fs = 1000
+    b = open_bridge(f"twin://?seed={seed}")
+    full_loop_initialise(b, InitConfig(start_v=-2.0), rate_hz=fs)
+    b.configure(BridgeConfig(sample_rate_hz=fs, safe_v=-2.0))
+    b.arm()
+    u = np.concatenate([np.linspace(-2.0, 7.0, 90_001), np.linspace(7.0, -2.0, 90_001)[1:]])
+    y = b.stream(u).y_um
+    b.disarm()
+    b.close()
+    return fit_outer_loop(outer_loop(np.arange(u.size) / fs, u, y, "twin major loop")).params
+
+
+def arc_dahl_10um() -> ARC:
+    """§3.5: ARC + Dahl disturbance feedforward. With the hysteresis fed forward the slope the
+    ARC sees is the model's k, so the bounds come from ku = (0.7, 1.2)·k (§3.4.1's way); Γ is
+    scaled by (2.4/10)² for the larger regressor."""
+    from piezo_hil.control.arc import ARCFeedforward, DisturbanceFeedforward
+    from piezo_hil.identification.dynamics import PhysicalRanges, arc_config_from_ranges
+    from piezo_hil.models.dahl import DahlModel
+
+    p = identified_dahl_params()
+    cfg = arc_config_from_ranges(PhysicalRanges(ku=(0.7 * p.k, 1.2 * p.k), offset=1.0))
+    s = (2.4 / 10.0) ** 2
+    g = cfg.gamma
+    cfg = cfg.with_(gamma=(g[0] * s, g[1] * s, g[2] * s, g[3]))
+    model = DahlModel(p)
+    model.reset_initialised()           # the state the full-loop initialisation leaves
+    return ARCFeedforward(cfg, DisturbanceFeedforward.from_dahl(model))
+
+
+def arc_10um() -> ARC:
+    s = (2.4 / 10.0) ** 2
+    cfg = ARCConfig.thesis_ch3()
+    g = cfg.gamma
+    return ARC(cfg.with_(gamma=(g[0] * s, g[1] * s, g[2] * s, g[3])))
+
+
 ROWS = [
     Row("ARC, 2.4 um 100 Hz sine, 50 kHz (Table 3.1)", lambda: ARC(ARCConfig.thesis_ch3()),
         Sine(2.4, 100.0), 50_000, (50.4, 7.08, 10.3)),
@@ -73,6 +115,10 @@ ROWS = [
         PseudoTriangle(2.4, 50.0), 10_000, (None, None, 7.22)),
     Row("ARC + displacement harmonic 1, 9 um 100 Hz sine, 10 kHz", displacement_9um,
         Sine(9.0, 100.0), 10_000, (None, None, 23.0), start_v=-2.0, anchor_offset_um=1.5),
+    Row("ARC + Dahl FF, 10 um 100 Hz sine, 50 kHz (§3.5.1)", arc_dahl_10um,
+        Sine(10.0, 100.0), 50_000, (None, None, 16.0), start_v=-2.0, anchor_offset_um=1.5),
+    Row("  ARC alone, same 10 um sine", arc_10um,
+        Sine(10.0, 100.0), 50_000, (None, None, None), start_v=-2.0, anchor_offset_um=1.5),
     Row("PID + notch (baseline), 2.4 um 100 Hz sine, 50 kHz", lambda: PID(PIDConfig()),
         Sine(2.4, 100.0), 50_000, (None, None, None)),
     Row("SMC + linear inverse (baseline), same, 50 kHz", lambda: SlidingModeFF(SMCConfig(g_um_per_v=1.1)),
