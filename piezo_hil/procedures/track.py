@@ -59,6 +59,9 @@ class _Shifted(Trajectory):
         return y + self.shift, yd, ydd
 
 
+INIT_CHUNK = 1 << 16     # samples per stream() call during initialisation
+
+
 @dataclass(frozen=True)
 class InitConfig:
     """Full-loop initialisation (§3.2.1), played open loop at ``rate_hz``."""
@@ -118,13 +121,17 @@ def full_loop_initialise(bridge: Bridge, c: InitConfig = InitConfig(), rec: Any 
     u = initialisation_waveform(c, fs)
     rec.event("phase", "full-loop initialisation", samples=int(u.size), rate_hz=fs)
     bridge.arm()
+    last_y = np.empty(0)
     try:
-        res = bridge.stream(u)
+        # in chunks: bounded memory, and the host never goes quiet long enough for the watchdog
+        for k in range(0, u.size, INIT_CHUNK):
+            chunk = u[k:k + INIT_CHUNK]
+            res = bridge.stream(chunk)
+            rec.block((k + np.arange(chunk.size)) / fs, chunk, res.y_um, res.true_um)
+            last_y = res.y_um
     finally:
         bridge.disarm()
-    t = np.arange(u.size) / fs
-    rec.block(t, u, res.y_um, res.true_um)
-    return float(np.mean(res.y_um[-max(1, fs // 10):]))
+    return float(np.mean(last_y[-max(1, min(last_y.size, fs // 10)):]))
 
 
 def track(bridge: Bridge, ctrl: Controller, trajectory: Trajectory, rate_hz: int = 50_000,
