@@ -43,13 +43,15 @@ class Row:
     anchor_offset_um: float = 0.0
 
 
-def twin_tuned_harmonics(freq_hz: float) -> ARC:
-    """Time harmonics 1..5 (even ones too: the twin's loop is asymmetric, so 200 Hz dominates
-    the error), slower adaptation (Γ = 4, 4e5, 4e5, 2e6, harmonics 3e5) and k = 6000."""
-    hs = (1, 2, 3, 4, 5)
+def twin_tuned_harmonics(freq_hz: float, hs: tuple[int, ...] = (1, 2, 3, 4, 5), k: float = 6000.0,
+                         g_h: float = 3e5, g13: tuple[float, ...] = (4.0, 4e5, 4e5, 2e6)) -> ARC:
+    """Time harmonics including even ones (the twin's loop is asymmetric, so 200 Hz dominates the
+    error of a 100 Hz sine), slower adaptation than §4.5.1 (whose harmonic gain 2e6 oscillates
+    near 920 Hz on the twin)."""
+    m = len(hs)
     cfg = ARCConfig.thesis_ch4(hs)
-    cfg = cfg.with_(k=6000.0, gamma=(4.0, 4e5, 4e5, 2e6) + (3e5,) * 10,
-                    theta_min=cfg.theta_min[:4] + (-500.0,) * 10, theta_max=cfg.theta_max[:4] + (500.0,) * 10)
+    cfg = cfg.with_(k=k, gamma=tuple(g13) + (g_h,) * (2 * m),
+                    theta_min=cfg.theta_min[:4] + (-500.0,) * (2 * m), theta_max=cfg.theta_max[:4] + (500.0,) * (2 * m))
     return arc_time_harmonics(freq_hz, hs, cfg)
 
 
@@ -112,6 +114,9 @@ ROWS = [
     Row("  same, harmonics 1..5, twin-tuned", lambda: twin_tuned_harmonics(100.0),
         Sine(2.4, 100.0), 10_000, (33.6, 4.36, 3.07)),
     Row("ARC + time harmonics 1,3,5, 50 Hz pseudo-triangle, 10 kHz", lambda: arc_time_harmonics(50.0),
+        PseudoTriangle(2.4, 50.0), 10_000, (None, None, 7.22)),
+    Row("  same, harmonics 1..9, twin-tuned",
+        lambda: twin_tuned_harmonics(50.0, tuple(range(1, 10)), k=8000.0, g_h=1e5),
         PseudoTriangle(2.4, 50.0), 10_000, (None, None, 7.22)),
     Row("ARC + displacement harmonic 1, 9 um 100 Hz sine, 10 kHz", displacement_9um,
         Sine(9.0, 100.0), 10_000, (None, None, 23.0), start_v=-2.0, anchor_offset_um=1.5),
