@@ -16,7 +16,6 @@ initialisation, max |y - mean y| over two periods' worth of samples, mean over w
 from __future__ import annotations
 
 import argparse
-import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
