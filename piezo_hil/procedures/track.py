@@ -5,8 +5,9 @@
 1. (optional, default on) full-loop initialisation (§2.2.3, §3.2.1) played open loop at the
    tracking rate: 0 → +10 V → -2 V at 0.1 V/s, hold 10 s, then to the starting input (0 V: "a loop
    starting from zero input", §3.4.1) at the same rate and a short hold;
-2. the trajectory is anchored at the measured starting position, evaluated on the control
-   grid and validated (range, speed) before anything moves;
+2. before anything moves, the trajectory's speed, acceleration and span are checked; after the
+   initialisation it is anchored at the measured starting position and its absolute range
+   checked before servo mode begins;
 3. servo mode at ``rate_hz``: per tick the trajectory filter (eq. 3.24, started at the
    stage's position and at rest) gives the desired state, the controller the input;
 4. metrics (§3.4.3) on the measured and, on the twin, the true position.
@@ -18,6 +19,7 @@ up to the fault is kept: the raised FaultError carries it as ``exc.partial`` (a 
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any, Protocol
@@ -25,7 +27,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from piezo_hil.control.trajectory_filter import TrajectoryFilter
-from piezo_hil.errors import BridgeError, FaultError
+from piezo_hil.errors import BridgeError, FaultError, TrajectoryError
 from piezo_hil.hal import Bridge, BridgeConfig
 from piezo_hil.metrics import TrackingMetrics, tracking_metrics_pair
 from piezo_hil.trajectories import Trajectory, TrajectoryLimits, check_trajectory
@@ -148,12 +150,20 @@ def track(bridge: Bridge, ctrl: Controller, trajectory: Trajectory, rate_hz: int
             raise ValueError("track: give duration_s for a trajectory without a period")
         duration_s = periods * trajectory.period_s
     start_v = initialise.start_v if initialise is not None else 0.0
-    if initialise is not None:
-        full_loop_initialise(bridge, initialise, rec, u_min_v, u_max_v, rate_hz=rate_hz)
     info = bridge.info
     if limits is None:
         lo, hi = info.y_range_um
         limits = TrajectoryLimits(lo, hi - 4 * info.y_lsb_um, v_max_um_s)   # below ADC saturation
+    # refuse what can be refused before anything moves: speed, acceleration, and (anchored) span
+    pre = check_trajectory(trajectory, duration_s, rate_hz,
+                           TrajectoryLimits(-math.inf, math.inf, limits.v_max_um_s, limits.a_max_um_s2)
+                           if anchor else limits)
+    span = float(np.ptp(pre.y_um)) + abs(anchor_offset_um)
+    if anchor and span > limits.y_max_um - limits.y_min_um:
+        raise TrajectoryError(f"{trajectory.name}: refused - it spans {span:.6g} um, more than the stage's "
+                              f"range [{limits.y_min_um:g}, {limits.y_max_um:g}] um")
+    if initialise is not None:
+        full_loop_initialise(bridge, initialise, rec, u_min_v, u_max_v, rate_hz=rate_hz)
     bridge.configure(BridgeConfig(sample_rate_hz=rate_hz, u_min_v=u_min_v, u_max_v=u_max_v, safe_v=start_v))
     bridge.arm()
     try:

@@ -94,12 +94,18 @@ def test_a_trajectory_out_of_range_is_refused_before_anything_moves() -> None:
     b = open_bridge("twin://?seed=1")
     with pytest.raises(TrajectoryError, match="above the top of the range"):
         track(b, ARC(ARCConfig.thesis_ch3()), Sine(14.0, 10.0), rate_hz=10_000, periods=2, initialise=None)
-    with pytest.raises(TrajectoryError, match="faster than the limit of 500 um/s"):
-        track(b, ARC(ARCConfig.thesis_ch3()), Sine(2.4, 100.0), rate_hz=10_000, periods=2, initialise=None,
-              v_max_um_s=500.0)
-    # refused before servo mode began: the bridge is back to configured and disarmed
+    assert b.config is not None
+    # refused after anchoring, before servo mode began: the bridge is back to configured and disarmed
     assert b.phase in ("configured", "open")
     b.close()
+    b = open_bridge("twin://?seed=1")
+    with pytest.raises(TrajectoryError, match="faster than the limit of 500 um/s"):
+        track(b, ARC(ARCConfig.thesis_ch3()), Sine(2.4, 100.0), rate_hz=10_000, periods=2, initialise=QUICK_INIT,
+              v_max_um_s=500.0)
+    with pytest.raises(TrajectoryError, match="spans 30 um, more than the stage's range"):
+        track(b, ARC(ARCConfig.thesis_ch3()), Sine(30.0, 1.0), rate_hz=1_000, periods=2, initialise=QUICK_INIT)
+    # these two were refused before the initialisation: the bridge was never even configured
+    assert b.config is None
 
 
 def test_a_fault_during_tracking_keeps_the_record(monkeypatch) -> None:  # type: ignore[no-untyped-def]
