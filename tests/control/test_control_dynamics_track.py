@@ -126,3 +126,24 @@ def test_a_fault_during_tracking_keeps_the_record(monkeypatch) -> None:  # type:
     assert not part.complete and len(part.y_um) == 400 and "WATCHDOG" in part.faults[0]
     assert b.phase != "servo"
     b.close()
+
+
+def test_tracking_publishes_every_tick_to_a_recorder(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    import functools
+
+    from piezo_hil.telemetry.mcap_sink import McapSink
+    from piezo_hil.telemetry.publisher import Publisher
+
+    ctrl = ARC(ARCConfig.thesis_ch3())
+    b = open_bridge("twin://?seed=1")
+    with Publisher([functools.partial(McapSink, str(tmp_path))]) as pub:
+        rec = pub.begin_run("track", config={"controller": "arc"}, bridge_info=b.info.as_dict(),
+                            term_names=ctrl.term_names, theta_names=ctrl.theta_names, sample_rate_hz=10_000)
+        res = track(b, ctrl, Sine(2.4, 100.0), rate_hz=10_000, periods=3, initialise=QUICK_INIT, rec=rec)
+        summary = rec.close()
+    b.close()
+    from piezo_hil.procedures.track import initialisation_waveform
+    n_init = initialisation_waveform(QUICK_INIT, 10_000).size
+    assert summary.lost == 0 and not summary.sink_errors
+    assert summary.samples == n_init + res.y_um.size
+    assert summary.events >= 3 and summary.path is not None
