@@ -58,7 +58,10 @@ def test_frequency_response_shows_the_resonance_and_a_flat_low_band() -> None:
     assert np.all(fr.gain_um_per_v > 0)
     # a resonance peak between 5 and 6 kHz, at every offset
     assert np.all((fr.peak_hz() >= 4800) & (fr.peak_hz() <= 5800))
-    # gain falls by less than a third from 20 Hz to 300 Hz (it is not flat on this twin, see the report)
+    # the same response at every offset (fig. 3.4): gains within 10 % of each other
+    g = fr.gain_um_per_v
+    assert np.all(np.abs(g[0] / g[1] - 1.0) < 0.10)
+    # gain falls by less than a third from 20 Hz to 300 Hz (this twin: about 18 %, with 31° of lag)
     dev, _ = fr.flat_below(300.0)
     assert dev < 0.33
 
