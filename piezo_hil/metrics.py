@@ -50,7 +50,8 @@ def tracking_metrics(t_s: ArrayLike, y_um: ArrayLike, yd_um: ArrayLike, period_s
     Tf = float(t[-1] - t[0])
     if Tf <= 0.0:
         raise DataError("metrics: the run has zero duration")
-    if period_s is not None and 2.0 * period_s > Tf:
+    dt = float(t[1] - t[0])
+    if period_s is not None and 2.0 * period_s > Tf + 1.5 * dt:   # a run of n periods ends one sample short
         raise DataError(f"metrics: the run ({Tf:g} s) is shorter than two periods ({2 * period_s:g} s)")
     l2 = float(np.sqrt(np.trapezoid(e * e, t) / Tf))
     em = float(np.max(np.abs(e)))

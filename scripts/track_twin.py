@@ -98,6 +98,55 @@ def arc_dahl_10um() -> ARC:
     return ARCFeedforward(cfg, DisturbanceFeedforward.from_dahl(model))
 
 
+def arc_dahl_span(span_um: float):  # type: ignore[no-untyped-def]
+    """ARC + Dahl FF as :func:`arc_dahl_10um`, Γ scaled for a trajectory spanning ``span_um``."""
+    from piezo_hil.control.arc import ARCFeedforward, DisturbanceFeedforward
+    from piezo_hil.identification.dynamics import PhysicalRanges, arc_config_from_ranges
+    from piezo_hil.models.dahl import DahlModel
+
+    p = _dahl_cache.get("p") or _dahl_cache.setdefault("p", identified_dahl_params())
+    cfg = arc_config_from_ranges(PhysicalRanges(ku=(0.7 * p.k, 1.2 * p.k), offset=1.0))
+    s = min(1.0, (2.4 / span_um) ** 2)
+    g = cfg.gamma
+    cfg = cfg.with_(gamma=(g[0] * s, g[1] * s, g[2] * s, g[3]))
+    model = DahlModel(p)
+    model.reset_initialised()
+    return ARCFeedforward(cfg, DisturbanceFeedforward.from_dahl(model))
+
+
+_dahl_cache: dict[str, object] = {}
+
+
+def table_3_3(init: InitConfig, only: str = "") -> None:
+    """Table 3.2's profiles with ARC + Dahl FF at 50 kHz: max error in % of range and MSE (µm²)."""
+    from piezo_hil.trajectories import table_3_2
+
+    thesis = {"a": (1.1, 3.7e-5), "b": (0.76, 4.0e-5), "c": (2.4, 1.1e-4), "d": (1.9, 5.5e-5),
+              "e": (4.2, 1.8e-5), "f": (3.0, 7.0e-5)}
+    bj = {"a": (1.04, 0.03), "b": (0.84, 0.02), "c": (1.40, 0.03), "d": (1.16, 0.02), "e": (2.32, 0.07),
+          "f": (1.83, 0.03)}
+    periods = {"a": 4, "b": 2, "c": 10, "d": 5, "e": 20, "f": 10}
+    print(f"{'Table 3.3 profile':20s} | {'B&J max% / MSE':16s} | {'thesis max% / MSE':18s} | "
+          f"{'twin max% / MSE (measured)':28s} | {'(true)':18s}")
+    for key in [k for k in "abcdef" if not only or k in only]:
+        traj = table_3_2(key)
+        t0 = time.perf_counter()
+        b = open_bridge("twin://?seed=1")
+        try:
+            span = float(np.ptp(traj.evaluate(np.linspace(0, traj.period_s or 1.0, 20_001))[0]))
+            res = track(b, arc_dahl_span(span), traj, rate_hz=50_000, periods=periods[key],
+                        initialise=InitConfig(rate_v_per_s=init.rate_v_per_s, hold_s=init.hold_s, start_v=-2.0),
+                        anchor_offset_um=1.5)  # type: ignore[arg-type]
+            m, t = res.metrics["measured"], res.metrics["true"]
+            out = f"{m.max_error_pct:8.2f} / {m.mse_um2:9.2e}      | {t.max_error_pct:5.2f} / {t.mse_um2:8.2e}"
+        except Exception as exc:
+            out = f"failed: {type(exc).__name__}: {str(exc)[:40]}"
+        finally:
+            b.close()
+        print(f"({key}) {periods[key]:2d} periods        | {bj[key][0]:5.2f} / {bj[key][1]:7.2g}  | "
+              f"{thesis[key][0]:5.2f} / {thesis[key][1]:8.2g}  | {out}  ({time.perf_counter() - t0:.0f} s)", flush=True)
+
+
 def arc_10um() -> ARC:
     s = (2.4 / 10.0) ** 2
     cfg = ARCConfig.thesis_ch3()
@@ -153,8 +202,12 @@ def main() -> None:
     ap.add_argument("--init", choices=("thesis", "quick"), default="quick")
     ap.add_argument("--rows", default="", help="comma-separated substrings of row names")
     ap.add_argument("--periods", type=float, default=20.0)
+    ap.add_argument("--table33", action="store_true", help="run Table 3.2's profiles (ARC + Dahl FF) instead")
     a = ap.parse_args()
     base = InitConfig() if a.init == "thesis" else InitConfig(rate_v_per_s=10.0, hold_s=0.5)
+    if a.table33:
+        table_3_3(base, a.rows)
+        return
     print(f"initialisation: {a.init}; {a.periods:g} periods per row; errors in nm")
     print(f"{'case':58s} | {'thesis e_M / L2 / e_F':22s} | {'measured e_M / L2 / e_F':24s} | {'true e_M / L2 / e_F':22s}")
     for r in ROWS:

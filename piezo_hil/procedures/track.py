@@ -245,7 +245,7 @@ def _result(t: np.ndarray, us: list[float], ys: list[float], yts: list[float] | 
     yda = np.asarray(yds)
     yta = np.asarray(yts) if yts is not None else None
     m: dict[str, TrackingMetrics] = {}
-    if len(ys) >= 2 and (period is None or t[-1] - t[0] >= 2 * period):
+    if len(ys) >= 2 and (period is None or t[-1] - t[0] + 1.5 * (t[1] - t[0]) >= 2 * period):
         m = tracking_metrics_pair(t, ya, yta, yda, period)
     return TrackResult(t, np.asarray(us), ya, yta, yda, np.asarray(yr), np.asarray(thetas, dtype=float),
                        m, y0, u0, complete, faults)
