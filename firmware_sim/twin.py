@@ -132,35 +132,43 @@ class Twin:
         self.amplifier = Amplifier(a, self.dt_s, v0=0.0)
         self.preisach = Preisach(h.term_weight_um, h.term_center_v, h.term_width_v,
                                  h.v_min, h.v_max, v0=self.amplifier.v)
-        self.modal: ModalZoh = modal_zoh(plant_linear_system(params), self.dt_s)
+        self._set_discretisation()
         r0, d0 = self._split(self.preisach.y, self.amplifier.v)
-        xi0 = self.modal.steady_state(np.array([r0, d0]))
-        self._lam = [complex(v) for v in self.modal.lam]
-        self._g_r = [complex(v) for v in self.modal.gain[:, 0]]
-        self._g_d = [complex(v) for v in self.modal.gain[:, 1]]
-        self._c_true = [complex(v) for v in self.modal.out[0]]
-        self._c_sense = [complex(v) for v in self.modal.out[1]]
-        self._xi = [complex(v) for v in xi0]
-        # the per-sample path keeps real modes as floats (cheaper than complex arithmetic)
-        self._real = [i for i in range(len(self._lam)) if self.modal.is_real[i]]
-        self._cplx = [i for i in range(len(self._lam)) if i not in self._real]
+        self._xi = [complex(v) for v in self.modal.steady_state(np.array([r0, d0]))]
         self._unpack_modes()
         self._packed = True
-        # sensor delay: D = n + phi samples, history of sensed values s[k]
-        delay = s.delay_s * self.sample_rate_hz
-        self._delay_n = int(math.floor(delay + 1e-9))
-        self._delay_phi = max(0.0, delay - self._delay_n)
-        s0 = self._sense_now()
-        self._hist: deque[float] = deque([s0] * (self._delay_n + 2), maxlen=self._delay_n + 2)
+        self._reset_delay_line()
         self._noise_sigma_um = s.noise_sigma_nm * 1e-3
         self._inv_um_per_v = 1.0 / s.um_per_v
         self._k = 0  # samples taken
+        self._k_base = 0  # sample count and time at the last rate change
+        self._t_base_s = 0.0
         self._chunk_index = -1
         self._chunk: list[float] = []
         self._noise_cache: dict[int, np.ndarray] = {}
         self.last_u_v = self.dac.volts(self.dac.code(0.0))
 
     # --- helpers -----------------------------------------------------------------------
+    def _set_discretisation(self) -> None:
+        """Exact ZOH of the linear section at the present dt (modal coordinates kept)."""
+        self.modal: ModalZoh = modal_zoh(plant_linear_system(self.params), self.dt_s)
+        self._lam = [complex(v) for v in self.modal.lam]
+        self._g_r = [complex(v) for v in self.modal.gain[:, 0]]
+        self._g_d = [complex(v) for v in self.modal.gain[:, 1]]
+        self._c_true = [complex(v) for v in self.modal.out[0]]
+        self._c_sense = [complex(v) for v in self.modal.out[1]]
+        # the per-sample path keeps real modes as floats (cheaper than complex arithmetic)
+        self._real = [i for i in range(len(self._lam)) if self.modal.is_real[i]]
+        self._cplx = [i for i in range(len(self._lam)) if i not in self._real]
+
+    def _reset_delay_line(self) -> None:
+        """Sensor delay D = n + phi samples; the history starts at the present sensed value."""
+        delay = self.params.sensor.delay_s * self.sample_rate_hz
+        self._delay_n = int(math.floor(delay + 1e-9))
+        self._delay_phi = max(0.0, delay - self._delay_n)
+        s0 = self._sense_now()
+        self._hist: deque[float] = deque([s0] * (self._delay_n + 2), maxlen=self._delay_n + 2)
+
     def _unpack_modes(self) -> None:
         """Split the modal state into float (real modes) and complex lists for ``step``."""
         re_, cx = self._real, self._cplx
@@ -203,7 +211,31 @@ class Twin:
 
     @property
     def time_s(self) -> float:
-        return self._k * self.dt_s
+        return self._t_base_s + (self._k - self._k_base) * self.dt_s
+
+    def set_sample_rate(self, sample_rate_hz: float) -> None:
+        """Change the sample rate in place, keeping the plant's physical state.
+
+        The hysteresis memory, the amplifier output and every relaxation, mechanical and
+        sensor state carry over: only the discretisation changes (the modal coordinates are
+        those of the continuous system, so they are valid at any step). The sensor's delay
+        line restarts from the present sensed value, an approximation that matters only if
+        the stage moves within one delay (1e-4 s) of the change; the firmware changes the
+        rate only while it holds its output.
+        """
+        if not (isinstance(sample_rate_hz, (int, float)) and 1_000 <= sample_rate_hz <= 200_000):
+            raise ValueError(f"sample_rate_hz {sample_rate_hz!r} outside 1000..200000 Hz")
+        if float(sample_rate_hz) == self.sample_rate_hz:
+            return
+        xi = list(self._state())
+        self._t_base_s, self._k_base = self.time_s, self._k
+        self.sample_rate_hz = float(sample_rate_hz)
+        self.dt_s = 1.0 / self.sample_rate_hz
+        self.amplifier = Amplifier(self.params.amplifier, self.dt_s, v0=self.amplifier.v)
+        self._set_discretisation()
+        self._xi = xi
+        self._unpack_modes()
+        self._reset_delay_line()
 
     @property
     def samples(self) -> int:

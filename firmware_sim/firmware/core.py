@@ -239,8 +239,17 @@ class BridgeFirmware:
         self._lo, self._hi, self._slew = c.u_min_code, c.u_max_code, c.slew_q16
         self._truth_on = bool(c.flags & ConfigFlag.REPORT_TRUTH)
         self._dt_s = 1.0 / c.sample_rate_hz
-        if self.twin is None or self._twin_rate != c.sample_rate_hz:
+        if self.twin is None:
             self._new_twin(c.sample_rate_hz)
+        elif self._twin_rate != c.sample_rate_hz:
+            # the same stage at another rate: its hysteresis memory and creep state carry over;
+            # a plant model that cannot change its rate in place is built anew
+            set_rate = getattr(self.twin, "set_sample_rate", None)
+            if set_rate is None:
+                self._new_twin(c.sample_rate_hz)
+            else:
+                set_rate(c.sample_rate_hz)
+                self._twin_rate = c.sample_rate_hz
         self.state = State.CONFIGURED
         # a configured, disarmed device holds the safe code
         self._start_ramp(c.safe_code, "configure")

@@ -52,6 +52,11 @@ class TwinAdapter:
         b = self.twin.run_block(dac_codes)
         return TwinBlockCodes(b.adc_codes + self._off, b.saturated, b.true_um)
 
+    def set_sample_rate(self, sample_rate_hz: int) -> None:
+        """Re-discretise in place: the stage keeps its hysteresis and creep state."""
+        self.twin.set_sample_rate(sample_rate_hz)
+        self._step = self.twin.step
+
     @property
     def true_position_um(self) -> float:
         return self.twin.true_position_um

@@ -111,9 +111,8 @@ def full_loop_initialise(bridge: Bridge, c: InitConfig = InitConfig(), rec: Any 
     """Play the initialisation open loop; returns the measured position at the end (µm).
     The bridge is left configured and disarmed, holding ``c.start_v`` as its safe output.
 
-    Run it at the sample rate of the experiment that follows (``c.rate_hz`` or ``rate_hz``):
-    the emulated bridge starts a fresh twin when the sample rate is reconfigured, which
-    would lose the initialised state."""
+    It runs at ``c.rate_hz`` (or ``rate_hz``); a later reconfiguration to another rate keeps
+    the stage's state."""
     rec = rec or _NullRecorder()
     fs = c.rate_hz or rate_hz
     if fs is None:

@@ -181,9 +181,10 @@ def test_contract_limits_clamp_and_report(opener: Opener) -> None:
 
 def test_contract_watchdog_fault_and_recovery(opener: Opener) -> None:
     with opener() as b:
-        b.configure(BridgeConfig(sample_rate_hz=20_000, watchdog_s=0.05, safe_ramp_s=0.005))
+        # long enough that a loaded machine's gap between configure and arm never trips it
+        b.configure(BridgeConfig(sample_rate_hz=20_000, watchdog_s=0.2, safe_ramp_s=0.005))
         b.arm()
-        time.sleep(0.2)                       # the host goes quiet while armed
+        time.sleep(0.6)                       # the host goes quiet while armed
         with pytest.raises(FaultError, match="watchdog") as ei:
             b.stream(np.full(100, 1.0))
         assert ei.value.name == "WATCHDOG"

@@ -126,9 +126,11 @@ def test_slew_limit_is_enforced_in_firmware(bridge_and_core: Any) -> None:
 
 # ------------------------------------------------------------------- link loss
 def test_link_loss_mid_run_watchdog_ramps_to_safe_and_host_says_so() -> None:
-    b, dev, tr = framed(timeout_s=0.1)
+    # wall-clock watchdog: generous enough that a loaded machine's scheduling gaps between
+    # servo steps never trip it; the host's timeout outlasts it, so it has expired when we look
+    b, dev, tr = framed(timeout_s=0.5)
     core = dev.core
-    b.configure(BridgeConfig(sample_rate_hz=RATE, watchdog_s=0.05, safe_v=0.5, safe_ramp_s=0.01))
+    b.configure(BridgeConfig(sample_rate_hz=RATE, watchdog_s=0.3, safe_v=0.5, safe_ramp_s=0.01))
     tw = spy(core)
     b.arm()
     s = b.servo_begin()
@@ -139,7 +141,7 @@ def test_link_loss_mid_run_watchdog_ramps_to_safe_and_host_says_so() -> None:
     with pytest.raises(BridgeTimeoutError) as ei:
         b.servo_step(6.0)
     msg = str(ei.value)
-    assert "servo_step" in msg and "watchdog (0.05 s)" in msg and "safe 0.500 V" in msg
+    assert "servo_step" in msg and "watchdog (0.3 s)" in msg and "safe 0.500 V" in msg
     dev.poll(time.monotonic())                        # the device's own clock runs on
     assert (core.state, core.fault) == (State.FAULT, Fault.WATCHDOG)
     safe = b.u_to_code(0.5)
