@@ -219,67 +219,26 @@ class ARC:
             sat = -1.0
         self._x2 = u_new
         self.saturated = sat != 0.0
-        # adaptation d theta/dt = Proj(Gamma phi e), stopped while v pushes into a limit
+        # adaptation d theta/dt = Proj(Gamma phi e) (eq. 3.8, 3.15), one forward-difference
+        # step clamped to the bounds (eq. 3.9, see projection.project_step); stopped while v
+        # pushes into an output limit (anti-windup)
         if not ((sat > 0.0 and v > 0.0) or (sat < 0.0 and v < 0.0)):
             g = self._gamma
             lo_t = self._lo
             hi_t = self._hi
             ge = e * dt
-            r = g[0] * p0 * ge
-            t = th[0]
-            # unrolled for the first four; eq. 3.9 with a clamp (see projection.project_step)
-            if r > 0.0:
-                if t < hi_t[0]:
-                    t += r
-                    th[0] = t if t < hi_t[0] else hi_t[0]
-            elif r < 0.0:
-                if t > lo_t[0]:
-                    t += r
-                    th[0] = t if t > lo_t[0] else lo_t[0]
-            r = g[1] * p1 * ge
-            t = th[1]
-            if r > 0.0:
-                if t < hi_t[1]:
-                    t += r
-                    th[1] = t if t < hi_t[1] else hi_t[1]
-            elif r < 0.0:
-                if t > lo_t[1]:
-                    t += r
-                    th[1] = t if t > lo_t[1] else lo_t[1]
-            r = g[2] * x2 * ge
-            t = th[2]
-            if r > 0.0:
-                if t < hi_t[2]:
-                    t += r
-                    th[2] = t if t < hi_t[2] else hi_t[2]
-            elif r < 0.0:
-                if t > lo_t[2]:
-                    t += r
-                    th[2] = t if t > lo_t[2] else lo_t[2]
-            r = g[3] * ge
-            t = th[3]
-            if r > 0.0:
-                if t < hi_t[3]:
-                    t += r
-                    th[3] = t if t < hi_t[3] else hi_t[3]
-            elif r < 0.0:
-                if t > lo_t[3]:
-                    t += r
-                    th[3] = t if t > lo_t[3] else lo_t[3]
-            if basis is not None:
-                i = 4
-                for b in ext:
-                    r = g[i] * b * ge
-                    t = th[i]
-                    if r > 0.0:
-                        if t < hi_t[i]:
-                            t += r
-                            th[i] = t if t < hi_t[i] else hi_t[i]
-                    elif r < 0.0:
-                        if t > lo_t[i]:
-                            t += r
-                            th[i] = t if t > lo_t[i] else lo_t[i]
-                    i += 1
+            phi = (p0, p1, x2, 1.0) if basis is None else (p0, p1, x2, 1.0, *ext)
+            for i, p in enumerate(phi):
+                r = g[i] * p * ge
+                t = th[i]
+                if r > 0.0:
+                    if t < hi_t[i]:
+                        t += r
+                        th[i] = t if t < hi_t[i] else hi_t[i]
+                elif r < 0.0:
+                    if t > lo_t[i]:
+                        t += r
+                        th[i] = t if t > lo_t[i] else lo_t[i]
         u_out = u_new + u_off
         self._last = (e, va, vs1, vs2, v, h, u_out, sat)
         return u_out
