@@ -33,6 +33,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import NamedTuple, Protocol, runtime_checkable
 
+from piezo_hil.control.base import LoggedTerms
 from piezo_hil.errors import ConfigError
 
 BASE_THETA_NAMES: tuple[str, ...] = ("theta1", "theta2", "theta3", "theta4")
@@ -142,7 +143,7 @@ class Basis(Protocol):
 TERM_NAMES: tuple[str, ...] = ("e", "va", "vs1", "vs2", "v", "h", "u", "sat")
 
 
-class ARC:
+class ARC(LoggedTerms):
     """The ARC of §3.3 (optionally with extra basis functions, chapter 4)."""
 
     term_names: tuple[str, ...] = TERM_NAMES
@@ -244,15 +245,6 @@ class ARC:
         return u_out
 
     # --- logging ----------------------------------------------------------
-    @property
-    def terms(self) -> dict[str, float]:
-        """The last step's internal terms (V/s for va, vs1, vs2, v; µm for e; V for u)."""
-        return dict(zip(self.term_names, self._last))
-
-    def term_values(self) -> tuple[float, ...]:
-        """The last step's terms in ``term_names`` order (no dict built)."""
-        return self._last
-
     @property
     def theta(self) -> tuple[float, ...]:
         """Current estimate theta_hat, in ``theta_names`` order."""

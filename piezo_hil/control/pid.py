@@ -16,6 +16,7 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
+from piezo_hil.control.base import LoggedTerms
 from piezo_hil.errors import ConfigError
 
 
@@ -75,7 +76,7 @@ class PIDConfig:
             raise ConfigError(f"PID config: u_min_v={self.u_min_v} must be below u_max_v={self.u_max_v}")
 
 
-class PID:
+class PID(LoggedTerms):
     """PI/PID with notch filters (baseline)."""
 
     term_names: tuple[str, ...] = ("e", "up", "ui", "ud", "u_pid", "u", "sat")
@@ -144,19 +145,9 @@ class PID:
         self._last = (e, up, self._i, ud, self._u0 + up + self._i + ud, u, sat)
         return u
 
-    @property
-    def terms(self) -> dict[str, float]:
-        return dict(zip(self.term_names, self._last))
-
-    def term_values(self) -> tuple[float, ...]:
-        return self._last
-
-    @property
-    def theta(self) -> tuple[float, ...]:
-        return ()
 
 
-class PController:
+class PController(LoggedTerms):
     """u = u0 + kp (y_d - y), clamped: the trivial baseline for cost comparisons."""
 
     term_names: tuple[str, ...] = ("e", "u")
@@ -182,10 +173,3 @@ class PController:
         self._last = (e, u)
         return u
 
-    @property
-    def terms(self) -> dict[str, float]:
-        return dict(zip(self.term_names, self._last))
-
-    @property
-    def theta(self) -> tuple[float, ...]:
-        return ()

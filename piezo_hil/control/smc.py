@@ -22,6 +22,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 from piezo_hil.control.arc import HysteresisFeedforward
+from piezo_hil.control.base import LoggedTerms
 from piezo_hil.errors import ConfigError
 
 
@@ -48,7 +49,7 @@ class SMCConfig:
             raise ConfigError(f"SMC config: u_min_v={self.u_min_v} must be below u_max_v={self.u_max_v}")
 
 
-class SlidingModeFF:
+class SlidingModeFF(LoggedTerms):
     """Hysteresis-inverse feedforward with integral sliding-mode feedback (baseline)."""
 
     term_names: tuple[str, ...] = ("e", "s", "u_ff", "w", "u", "sat")
@@ -97,13 +98,3 @@ class SlidingModeFF:
         self._last = (e, s, uff, self._w, u, sat)
         return u
 
-    @property
-    def terms(self) -> dict[str, float]:
-        return dict(zip(self.term_names, self._last))
-
-    def term_values(self) -> tuple[float, ...]:
-        return self._last
-
-    @property
-    def theta(self) -> tuple[float, ...]:
-        return ()
