@@ -19,3 +19,26 @@ settings.register_profile(
     suppress_health_check=[HealthCheck.too_slow],
 )
 settings.load_profile("piezo-hil")
+
+
+import importlib.util  # noqa: E402
+import sys  # noqa: E402
+from pathlib import Path  # noqa: E402
+from types import ModuleType  # noqa: E402
+
+import pytest  # noqa: E402
+
+
+@pytest.fixture
+def fakes() -> ModuleType:
+    """The fake bridge, recorder and small real jobs of the CLI and service tests
+    (tests/service/hil_fakes.py), loaded once under one module name."""
+    name = "piezo_hil_test_fakes"
+    if name not in sys.modules:
+        path = Path(__file__).parent / "service" / "hil_fakes.py"
+        spec = importlib.util.spec_from_file_location(name, path)
+        assert spec and spec.loader
+        mod = importlib.util.module_from_spec(spec)
+        sys.modules[name] = mod
+        spec.loader.exec_module(mod)
+    return sys.modules[name]

@@ -1,7 +1,7 @@
 """Small real fakes for the CLI and service tests: a bridge with a first-order plant, a recorder
 that remembers what it was given, and jobs that really drive them (not stubs).
 
-Loaded by tests/cli/conftest.py, tests/service/conftest.py and the subprocess script
+Loaded by the `fakes` fixture of tests/conftest.py and the subprocess script
 serve_fake.py.
 """
 
