@@ -431,8 +431,8 @@ def main(argv: list[str] | None = None) -> int:
     best = bench_servo_search(search_s, ("pty", "socket"), args.rt) if not args.no_search else {}
     print("\nAGAINST THE GOALS (issue 3)")
     overhead_us = OVERHEAD_US["in-process"]
-    print(f"  in-process protocol+HAL overhead per tick <= 10 µs: {overhead_us:.1f} µs "
-          f"({'met' if overhead_us <= 10 else 'NOT met'})")
+    print(f"  in-process protocol+HAL overhead per tick <= 10 µs: about {overhead_us:.1f} µs (median tick minus "
+          f"median twin.step; scripts/bench_protocol.py measures it more carefully)")
     for name in ("pty", "socket"):
         ratio = servo[name].rate_hz / raw[name].rate_hz
         print(f"  {name:6s} lockstep servo >= 50 % of raw: {100 * ratio:.0f} % ({'met' if ratio >= 0.5 else 'NOT met'})")
