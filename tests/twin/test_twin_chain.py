@@ -43,11 +43,14 @@ def test_step_and_run_block_agree(fs: int) -> None:
 
 def test_seed_makes_runs_repeatable_and_blocks_compose() -> None:
     codes = _codes(Twin(P, 20_000), 150_000)  # crosses noise chunk boundaries
+    codes[90_000:90_050] = Twin(P, 20_000).dac_code(11.0)  # a jump the current limit slows
     one = Twin(P, 20_000, seed=5).run_block(codes)
     tw = Twin(P, 20_000, seed=5)
-    parts = [tw.run_block(codes[i:i + 40_000]) for i in range(0, codes.size, 40_000)]
-    assert np.array_equal(one.adc_codes, np.concatenate([p.adc_codes for p in parts]))
-    np.testing.assert_allclose(one.true_um, np.concatenate([p.true_um for p in parts]), atol=1e-9)
+    cuts = [0, 7, 1000, 1001, 33_333, 65_536, 90_010, 90_049, 120_000, codes.size]
+    parts = [tw.run_block(codes[a:b]) for a, b in zip(cuts[:-1], cuts[1:])]
+    # however a signal is cut into blocks, the codes and the truth are bit-identical
+    np.testing.assert_array_equal(one.adc_codes, np.concatenate([p.adc_codes for p in parts]))
+    np.testing.assert_array_equal(one.true_um, np.concatenate([p.true_um for p in parts]))
     again = Twin(P, 20_000, seed=5).run_block(codes)
     assert np.array_equal(one.adc_codes, again.adc_codes)
     other = Twin(P, 20_000, seed=6).run_block(codes)
@@ -78,6 +81,10 @@ def test_bad_input_is_refused() -> None:
     tw = Twin(P, 10_000, seed=0)
     with pytest.raises(ValueError, match="65536"):
         tw.step(65536)
+    with pytest.raises(ValueError, match="integer"):
+        tw.step(1.5)  # type: ignore[arg-type]
+    assert tw.step(np.int64(30000)) == Twin(P, 10_000, seed=0).step(30000)
+    tw = Twin(P, 10_000, seed=0)
     with pytest.raises(ValueError, match="-1"):
         tw.run_block(np.array([0, -1]))
     with pytest.raises(ValueError, match="integers"):
@@ -97,3 +104,23 @@ def test_calibration_helpers_round_trip() -> None:
     assert tw.dac_volts(tw.dac_code(1.5)) == pytest.approx(1.5, abs=cal.dac_lsb_v)
     assert tw.adc_um(0) == 0.0 and tw.adc_volts(cal.adc_code_max) == pytest.approx(10.0, abs=1e-3)
     assert cal.amplifier_gain == 10.0
+
+
+def test_a_second_stage_file_with_other_part_counts_runs() -> None:
+    """Another stage: one Preisach term, three relaxation terms, one mode, an instantaneous
+    lattice share; step and run_block still agree and a held input settles on the static curve."""
+    import dataclasses
+
+    h = dataclasses.replace(P.hysteresis, term_weight_um=(10.0,), term_center_v=(40.0,),
+                            term_width_v=(80.0,), lattice_um_per_v=(0.1,),
+                            lattice_instant_fraction=0.3, offset_um=0.0)
+    r = dataclasses.replace(P.relaxation, tau_s=(2e-4, 3e-3, 1.0), weight=(0.8, 0.15, 0.05))
+    m = dataclasses.replace(P.mechanics, mode_hz=(8000.0,), damping=(0.05,), residue=(1.0,))
+    p2 = dataclasses.replace(P, name="other", hysteresis=h, relaxation=r, mechanics=m)
+    a, b = Twin(p2, 20_000, seed=3), Twin(p2, 20_000, seed=3)
+    codes = _codes(a, 8000)
+    sa = np.array([a.step(int(c))[0] for c in codes])
+    sb = b.run_block(codes).adc_codes
+    assert np.count_nonzero(sa != sb) <= 5 and np.abs(sa - sb).max() <= 1
+    held = b.run_block(np.full(200_000, b.dac_code(3.0)))  # 10 s: 10 time constants of the slowest
+    assert held.true_um[-1] == pytest.approx(b.static_output_um(), abs=1e-4)
