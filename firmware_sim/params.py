@@ -44,9 +44,12 @@ class AmplifierParams:
 class HysteresisParams:
     v_min: float  # V (actuator), lower edge of the Preisach plane
     v_max: float  # V (actuator), upper edge of the Preisach plane
-    term_weight_um: tuple[float, ...]  # c_j of E = sum c_j/2 (F_j(a) - F_j(b))^2
-    term_center_v: tuple[float, ...]  # centre of F_j = tanh((V - centre)/width)
-    term_width_v: tuple[float, ...]
+    # Preisach density mu(a, b) = sum_j c_j exp(kappa_j (a + b)) (1 + rho_j r/lambda_j) exp(-r/lambda_j),
+    # r = a - b
+    term_density_um_per_v2: tuple[float, ...]  # c_j, µm/V², the density on the diagonal at 0 V
+    term_skew_per_v: tuple[float, ...]  # kappa_j, 1/V: tilt of the density along the diagonal
+    term_decay_v: tuple[float, ...]  # lambda_j, V: decay of the density away from the diagonal
+    term_shoulder: tuple[float, ...]  # rho_j >= 0: 0 exponential fall-off, 1 flat at the diagonal
     lattice_um_per_v: tuple[float, ...]  # a_1.. of the anhysteretic polynomial sum a_k V^k
     lattice_instant_fraction: float  # share of the anhysteretic part that does not relax
     offset_um: float  # sensor zero: displacement at the Preisach bottom state and 0 V
@@ -109,9 +112,10 @@ _SCHEMA: dict[str, dict[str, _Spec]] = {
     "hysteresis": {
         "v_min": ("float", -1000, 1000),
         "v_max": ("float", -1000, 1000),
-        "term_weight_um": ("floats", 0, 1000),
-        "term_center_v": ("floats", -1000, 1000),
-        "term_width_v": ("floats", 1e-3, 1e4),
+        "term_density_um_per_v2": ("floats", 0, 100),
+        "term_skew_per_v": ("floats", -0.2, 0.2),
+        "term_decay_v": ("floats", 0.1, 1e4),
+        "term_shoulder": ("floats", 0, 100),
         "lattice_um_per_v": ("floats", -10, 10),
         "lattice_instant_fraction": ("float", 0, 1),
         "offset_um": ("float", -1000, 1000),
@@ -207,9 +211,10 @@ def _parse(doc: dict[str, Any]) -> TwinParams:
     _check(h["v_max"] > h["v_min"], "hysteresis.v_max", "must exceed hysteresis.v_min")
     _check(h["v_min"] <= a["v_out_min"] and h["v_max"] >= a["v_out_max"], "hysteresis.v_min",
            "the Preisach plane [v_min, v_max] must cover the amplifier's output range")
-    nt = len(h["term_weight_um"])
-    _check(len(h["term_center_v"]) == nt and len(h["term_width_v"]) == nt, "hysteresis.term_center_v",
-           "term_weight_um, term_center_v and term_width_v must have the same length")
+    nt = len(h["term_density_um_per_v2"])
+    _check(len(h["term_skew_per_v"]) == nt and len(h["term_decay_v"]) == nt and len(h["term_shoulder"]) == nt,
+           "hysteresis.term_skew_per_v",
+           "term_density_um_per_v2, term_skew_per_v, term_decay_v and term_shoulder must have the same length")
     _check(len(r["weight"]) == len(r["tau_s"]), "relaxation.weight", "must have one weight per tau_s")
     _check(abs(sum(r["weight"]) - 1.0) < 1e-9, "relaxation.weight",
            f"must sum to 1 (sums to {sum(r['weight']):.12g})")

@@ -130,7 +130,7 @@ class Twin:
         self._inst = h.lattice_instant_fraction
         self._offset = h.offset_um
         self.amplifier = Amplifier(a, self.dt_s, v0=0.0)
-        self.preisach = Preisach(h.term_weight_um, h.term_center_v, h.term_width_v,
+        self.preisach = Preisach(h.term_density_um_per_v2, h.term_skew_per_v, h.term_decay_v, h.term_shoulder,
                                  h.v_min, h.v_max, v0=self.amplifier.v)
         self.modal: ModalZoh = modal_zoh(plant_linear_system(params), self.dt_s)
         r0, d0 = self._split(self.preisach.y, self.amplifier.v)

@@ -111,8 +111,8 @@ def test_a_second_stage_file_with_other_part_counts_runs() -> None:
     lattice share; step and run_block still agree and a held input settles on the static curve."""
     import dataclasses
 
-    h = dataclasses.replace(P.hysteresis, term_weight_um=(10.0,), term_center_v=(40.0,),
-                            term_width_v=(80.0,), lattice_um_per_v=(0.1,),
+    h = dataclasses.replace(P.hysteresis, term_density_um_per_v2=(0.004,), term_skew_per_v=(0.01,),
+                            term_decay_v=(30.0,), term_shoulder=(0.5,), lattice_um_per_v=(0.1,),
                             lattice_instant_fraction=0.3, offset_um=0.0)
     r = dataclasses.replace(P.relaxation, tau_s=(2e-4, 3e-3, 1.0), weight=(0.8, 0.15, 0.05))
     m = dataclasses.replace(P.mechanics, mode_hz=(8000.0,), damping=(0.05,), residue=(1.0,))

@@ -61,7 +61,7 @@ def test_amplifier_gain_rails_bandwidth_and_slew() -> None:
 
 def _preisach(v0: float = 0.0) -> Preisach:
     h = P.hysteresis
-    return Preisach(h.term_weight_um, h.term_center_v, h.term_width_v, h.v_min, h.v_max, v0)
+    return Preisach(h.term_density_um_per_v2, h.term_skew_per_v, h.term_decay_v, h.term_shoulder, h.v_min, h.v_max, v0)
 
 
 def _path(op: Preisach, points: list[float], n: int = 200) -> list[float]:
