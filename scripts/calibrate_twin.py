@@ -19,7 +19,7 @@ Step 2 (through the dynamics). The creep terms lag a 0.1 V/s ramp a little, so a
 scale, a hysteresis scale and the offset are re-fitted by running the whole twin (1 kHz)
 through the initialisation and the major loop, so that the *measured* targets hold.
 
-Run: python scripts/calibrate_twin.py   (about a minute; prints TOML lines)
+Run: python scripts/calibrate_twin.py   (about two minutes; prints TOML lines)
 """
 
 from __future__ import annotations
@@ -128,8 +128,8 @@ def _branch_interp(u_seg: np.ndarray, y_seg: np.ndarray, uq: np.ndarray) -> np.n
     return np.interp(uq, u_seg, y_seg) if u_seg[-1] > u_seg[0] else np.interp(uq, u_seg[::-1], y_seg[::-1])
 
 
-N_TERM = 1  # one term fits: a second one goes to zero weight
-N_LAT = 4  # the reversible polynomial's order
+N_TERM = 2  # a ridge term and a narrow one (λ at its 1 V bound: nearly reversible, falling slope)
+N_LAT = 3  # the reversible polynomial's order (a 4th coefficient does not help)
 BOUNDS = ([0.0, -0.1, 1.0, 0.0] * N_TERM + [0.0, -0.01, -1e-4, -1e-6][:N_LAT] + [-30.0],   # c, ρ >= 0: μ >= 0
           [1.0, 0.1, 500.0, 100.0] * N_TERM + [1.0, 0.01, 1e-4, 1e-6][:N_LAT] + [30.0])
 
