@@ -9,11 +9,14 @@ behaviour: outer loop (asymmetry, warp) and reversal curves. It is rescaled to t
 (y -> s·y, i.e. k·s, σ/s, h_i/s^i, with h1 scaled so the 9 V loop spans 14 µm with a 14 % gap)
 and evaluated, from its closed-form branches, along the major loop, the first-order reversal
 curves from the ascending branch (to 1, 3, 5, 7 V and back to -2 V) and from the descending
-branch (to 5, 3, 1 V and back to 7 V). The Preisach operator (density
-c·exp(κ(α+β))·(1 + ρ r/λ)·exp(-r/λ), r = α-β) plus the cubic reversible polynomial is fitted to all of them by
-least squares, together with 12 µm at 7.5 V on the initialisation ramp (target 1) and about
-15.5 µm at 10 V (open-loop travel of a P-753.11C: 12 µm closed-loop, ~15 µm open-loop). This
-computes the Dahl branches from their closed form; no host-side model code is used.
+branch (to 5, 3, 1 V and back to 7 V). The Preisach operator (two terms of density
+c·exp(κ(α+β))·(1 + ρ r/λ)·exp(-r/λ), r = α-β) plus the cubic reversible polynomial is fitted to
+all of them by least squares, together with 12 µm at 7.5 V on the initialisation ramp
+(target 1), about 15.5 µm at 10 V (open-loop travel of a P-753.11C: 12 µm closed-loop, ~15 µm
+open-loop) and the Dahl model's slope just after a reversal at -1, 0, 2, 3 V (the small-signal
+gain at the offsets of target 6; in the Preisach operator it is the reversible slope). This
+computes the Dahl branches from their closed form; no host-side model code is used. The slow
+creep weights are set in the file before this runs (0.013 each; docs/twin.md says why).
 
 Step 2 (through the dynamics). The creep terms lag a 0.1 V/s ramp a little, so an overall
 scale, a hysteresis scale and the offset are re-fitted by running the whole twin (1 kHz)

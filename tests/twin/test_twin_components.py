@@ -237,3 +237,25 @@ def test_modes_above_nyquist_are_sampled_exactly() -> None:
         wd = w * np.sqrt(1 - z * z)
         want += r * (1 - np.exp(-z * w * t) * (np.cos(wd * t) + z / np.sqrt(1 - z * z) * np.sin(wd * t)))
     np.testing.assert_allclose(got, want, atol=1e-12)
+
+
+def test_preisach_everett_is_the_integral_of_its_density() -> None:
+    """E(α, β) in closed form equals ∫∫ μ over the triangle β <= β' <= α' <= α (both terms kinds:
+    a ridge with a shoulder ρ > 0 and a pure exponential), and descending branches use it too."""
+    from scipy.integrate import dblquad
+
+    c, kap, lam, rho = [0.003, 0.001], [-0.005, 0.01], [40.0, 15.0], [1.2, 0.0]
+    op = Preisach(c, kap, lam, rho, -30.0, 130.0, 0.0)
+
+    def mu(a: float, b: float) -> float:
+        return sum(ci * math.exp(ki * (a + b)) * (1 + ri * (a - b) / li) * math.exp(-(a - b) / li)
+                   for ci, ki, li, ri in zip(c, kap, lam, rho))
+
+    for alpha, beta in [(10.0, -5.0), (100.0, -20.0), (120.0, 110.0), (3.0, 2.999)]:
+        num = dblquad(lambda b, a: mu(a, b), beta, alpha, lambda a: beta, lambda a: a, epsabs=1e-15)[0]
+        assert op.everett(alpha, beta) == pytest.approx(num, rel=1e-9)
+    down = Preisach(c, kap, lam, rho, -30.0, 130.0, 0.0)
+    down.update(100.0)
+    y_top = down.y
+    down.update(20.0)  # first-order descent from 100 V: the drop is E(100, 20)
+    assert y_top - down.y == pytest.approx(op.everett(100.0, 20.0), rel=1e-12)

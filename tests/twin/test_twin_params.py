@@ -63,3 +63,15 @@ def test_preisach_plane_must_cover_the_amplifier_rails() -> None:
     d["hysteresis"]["v_max"] = 100.0
     with pytest.raises(TwinParamError, match="hysteresis.v_min"):
         parse_twin_params(d)
+
+
+def test_preisach_terms_need_one_value_of_each_kind_and_a_non_negative_density() -> None:
+    d = copy.deepcopy(_doc())
+    d["hysteresis"]["term_shoulder"] = d["hysteresis"]["term_shoulder"][:1]
+    with pytest.raises(TwinParamError, match="term_shoulder must have the same length"):
+        parse_twin_params(d)
+    for key, bad in (("term_density_um_per_v2", -1e-4), ("term_shoulder", -0.5)):
+        d = copy.deepcopy(_doc())
+        d["hysteresis"][key] = [bad] + d["hysteresis"][key][1:]
+        with pytest.raises(TwinParamError, match=f"hysteresis.{key}"):
+            parse_twin_params(d)
