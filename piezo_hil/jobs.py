@@ -29,6 +29,7 @@ from typing import Any, Callable, Mapping, Protocol
 from piezo_hil.config import Config
 from piezo_hil.errors import LifecycleError, PiezoHilError
 from piezo_hil.progress import NullProgress, Progress
+from piezo_hil.telemetry import NullRecorder
 
 
 class JobStopped(PiezoHilError):
@@ -49,22 +50,6 @@ class Recorder(Protocol):
 
     def event(self, kind: str, message: str, **fields: Any) -> None: ...
     def close(self) -> Any: ...
-
-
-class NullRecorder:
-    """Records nothing; same methods as the telemetry recorder."""
-
-    def sample(self, *args: Any, **kwargs: Any) -> None:
-        pass
-
-    def block(self, *args: Any, **kwargs: Any) -> None:
-        pass
-
-    def event(self, kind: str, message: str, **fields: Any) -> None:
-        pass
-
-    def close(self) -> None:
-        return None
 
 
 class BridgeLike(Protocol):

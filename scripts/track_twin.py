@@ -28,7 +28,8 @@ from piezo_hil.control.harmonic import arc_displacement_harmonics, arc_time_harm
 from piezo_hil.control.pid import PID, PIDConfig
 from piezo_hil.control.smc import SlidingModeFF, SMCConfig
 from piezo_hil.hal import BridgeConfig, open_bridge
-from piezo_hil.procedures.track import InitConfig, full_loop_initialise, track
+from piezo_hil.procedures.initialise import InitConfig
+from piezo_hil.procedures.track import StartConfig, full_loop_initialise, track
 from piezo_hil.trajectories import PseudoTriangle, Sine, Trajectory
 
 
@@ -69,7 +70,7 @@ def identified_dahl_params(seed: int = 1):  # type: ignore[no-untyped-def]
 
     fs = 1000
     b = open_bridge(f"twin://?seed={seed}")
-    full_loop_initialise(b, InitConfig(start_v=-2.0), rate_hz=fs)
+    full_loop_initialise(b, InitConfig(), StartConfig(start_v=-2.0), rate_hz=fs)
     b.configure(BridgeConfig(sample_rate_hz=fs, safe_v=-2.0))
     b.arm()
     u = np.concatenate([np.linspace(-2.0, 7.0, 90_001), np.linspace(7.0, -2.0, 90_001)[1:]])
@@ -126,12 +127,13 @@ ROWS = [
 ]
 
 
-def noise_floor_nm(init: InitConfig, rate_hz: int, period_s: float, seed: int = 1) -> float:
+def noise_floor_nm(init: InitConfig, rate_hz: int, period_s: float, seed: int = 1,
+                   start: StartConfig = StartConfig()) -> float:
     b = open_bridge(f"twin://?seed={seed}")
-    full_loop_initialise(b, init, rate_hz=rate_hz)
-    b.configure(BridgeConfig(sample_rate_hz=rate_hz, safe_v=init.start_v))
+    full_loop_initialise(b, init, start, rate_hz=rate_hz)
+    b.configure(BridgeConfig(sample_rate_hz=rate_hz, safe_v=start.start_v))
     b.arm()
-    y = b.stream(np.full(int(2.0 * rate_hz), init.start_v)).y_um[int(0.5 * rate_hz):]
+    y = b.stream(np.full(int(2.0 * rate_hz), start.start_v)).y_um[int(0.5 * rate_hz):]
     b.disarm()
     b.close()
     n = int(round(2 * period_s * rate_hz))
@@ -156,11 +158,12 @@ def main() -> None:
     for r in ROWS:
         if a.rows and not any(s.strip() in r.name for s in a.rows.split(",")):
             continue
-        init = InitConfig(rate_v_per_s=base.rate_v_per_s, hold_s=base.hold_s, start_v=r.start_v)
+        init = InitConfig(rate_v_per_s=base.rate_v_per_s, hold_s=base.hold_s)
+        start = StartConfig(start_v=r.start_v)
         t0 = time.perf_counter()
         b = open_bridge("twin://?seed=1")
         try:
-            res = track(b, r.make(), r.traj, rate_hz=r.rate_hz, periods=a.periods, initialise=init,
+            res = track(b, r.make(), r.traj, rate_hz=r.rate_hz, periods=a.periods, initialise=init, start=start,
                         anchor_offset_um=r.anchor_offset_um)  # type: ignore[arg-type]
             m, t = res.metrics["measured"], res.metrics["true"]
             meas = f"{m.e_M_nm:6.1f} / {m.L2_nm:6.2f} / {m.e_F_nm:6.2f}"

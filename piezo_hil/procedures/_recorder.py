@@ -17,25 +17,7 @@ class RecorderLike(Protocol):
     def event(self, kind: str, message: str, **fields: Any) -> None: ...
 
 
-try:  # the telemetry package's own, when it is there
-    from piezo_hil.telemetry.publisher import NullRecorder  # type: ignore[import-not-found,unused-ignore]
-except ImportError:  # pragma: no cover - depends on which parts are merged
-    class NullRecorder:  # type: ignore[no-redef]
-        """Same methods as the telemetry Recorder; records nothing."""
-
-        samples = 0
-
-        def sample(self, *args: Any, **kwargs: Any) -> None:
-            pass
-
-        def block(self, *args: Any, **kwargs: Any) -> None:
-            pass
-
-        def event(self, kind: str, message: str, **fields: Any) -> None:
-            pass
-
-        def close(self, timeout_s: float = 0.0) -> None:
-            return None
+from piezo_hil.telemetry import NullRecorder  # the one NullRecorder of the project
 
 
 def recorder(rec: Any) -> Any:

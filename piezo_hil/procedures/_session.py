@@ -5,6 +5,11 @@ progress callback sees the run advance and the recorder gets blocks), and keeps
 a continuous time axis across the waveforms it plays. The bridge's safe output
 is set to the session's hold voltage: configure and disarm ramp the output to
 it, so a session that ends where it holds leaves the hysteresis state alone.
+
+A bridge handed over already armed at the session's rate (the service and ``run``
+keep the stage held between jobs, docs/service.md) is used as it is: it is not
+configured again, and the session starts from ``held_v``, the input it holds.
+With ``keep_armed`` the session leaves the bridge armed, holding its last input.
 """
 
 from __future__ import annotations
@@ -63,7 +68,7 @@ class OpenLoopSession:
 
     def __init__(self, bridge: Bridge, *, rate_hz: int = 1000, u_min_v: float = -2.0, u_max_v: float = 10.0,
                  hold_v: float | None = None, rec: Any = None, progress: Progress | None = None,
-                 chunk_s: float = 10.0) -> None:
+                 chunk_s: float = 10.0, keep_armed: bool = False, held_v: float | None = None) -> None:
         self.bridge = bridge
         self.rate_hz = int(rate_hz)
         self.u_min_v = float(u_min_v)
@@ -74,21 +79,38 @@ class OpenLoopSession:
         self.chunk = max(1, int(chunk_s * self.rate_hz))
         self.t_next_s = 0.0
         self.last_u_v = self.hold_v
+        self.keep_armed = keep_armed
+        self.held_v = held_v
+        self.reused = False
         self._armed = False
 
+    def _can_reuse(self) -> bool:
+        cfg = getattr(self.bridge, "config", None)
+        return (getattr(self.bridge, "phase", None) == "armed" and cfg is not None
+                and int(cfg.sample_rate_hz) == self.rate_hz
+                and cfg.u_min_v <= self.u_min_v + 1e-9 and cfg.u_max_v >= self.u_max_v - 1e-9)
+
     def __enter__(self) -> OpenLoopSession:
-        self.bridge.configure(BridgeConfig(sample_rate_hz=self.rate_hz, u_min_v=self.u_min_v,
-                                           u_max_v=self.u_max_v, safe_v=self.hold_v))
-        self.bridge.arm()
+        if self._can_reuse():
+            self.reused = True          # held between jobs: configuring again would move the stage
+            if self.held_v is not None:
+                self.last_u_v = float(self.held_v)
+        else:
+            if getattr(self.bridge, "phase", None) == "armed":
+                self.bridge.disarm()
+            self.bridge.configure(BridgeConfig(sample_rate_hz=self.rate_hz, u_min_v=self.u_min_v,
+                                               u_max_v=self.u_max_v, safe_v=self.hold_v))
+            self.bridge.arm()
         self._armed = True
         self.rec.event("config", "open-loop session", rate_hz=self.rate_hz, u_min_v=self.u_min_v,
-                       u_max_v=self.u_max_v, hold_v=self.hold_v)
+                       u_max_v=self.u_max_v, hold_v=self.hold_v, reused_armed_bridge=self.reused)
         return self
 
-    def __exit__(self, *exc: object) -> None:
+    def __exit__(self, exc_type: object, *exc: object) -> None:
         if self._armed:
             self._armed = False
-            self.bridge.disarm()
+            if not (self.keep_armed and exc_type is None):
+                self.bridge.disarm()
 
     def check(self, u_v: np.ndarray, what: str) -> None:
         """Refuse a waveform beyond the allowed range before anything moves."""

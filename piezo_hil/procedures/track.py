@@ -2,9 +2,10 @@
 
     res = track(bridge, ctrl, trajectory, rate_hz=50_000, periods=20)
 
-1. (optional, default on) full-loop initialisation (§2.2.3, §3.2.1) played open loop at the
-   tracking rate: 0 → +10 V → -2 V at 0.1 V/s, hold 10 s, then to the starting input (0 V: "a loop
-   starting from zero input", §3.4.1) at the same rate and a short hold;
+1. (optional, default on) the full-loop initialisation of ``procedures.initialise`` (§2.2.3,
+   §3.2.1) played open loop at the tracking rate: → +10 V → -2 V at 0.1 V/s, hold 10 s, then to
+   the starting input (0 V: "a loop starting from zero input", §3.4.1) at the same rate and a
+   short hold (:class:`StartConfig`);
 2. the trajectory is anchored at the measured starting position, evaluated on the control
    grid and validated (range, speed) before anything moves;
 3. servo mode at ``rate_hz``: per tick the trajectory filter (eq. 3.24, started at the
@@ -18,8 +19,8 @@ up to the fault is kept: the raised FaultError carries it as ``exc.partial`` (a 
 
 from __future__ import annotations
 
-from collections.abc import Sequence
-from dataclasses import dataclass, field
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field, replace
 from typing import Any, Protocol
 
 import numpy as np
@@ -28,7 +29,14 @@ from piezo_hil.control.trajectory_filter import TrajectoryFilter
 from piezo_hil.errors import BridgeError, FaultError
 from piezo_hil.hal import Bridge, BridgeConfig
 from piezo_hil.metrics import TrackingMetrics, tracking_metrics_pair
+from piezo_hil.telemetry import NullRecorder
 from piezo_hil.trajectories import Trajectory, TrajectoryLimits, check_trajectory
+
+from ._session import OpenLoopSession, Progress, through
+from .initialise import InitConfig, run_initialisation
+
+# called every HOOK_TICKS ticks with (tick, ticks in all); may raise to stop (e.g. JobStopped)
+TickHook = Callable[[int, int], None]
 
 
 class Controller(Protocol):
@@ -37,12 +45,6 @@ class Controller(Protocol):
 
     def reset(self, y0_um: float, u0_v: float) -> None: ...
     def step(self, y_um: float, ref: Sequence[float], dt_s: float) -> float: ...
-
-
-class _NullRecorder:
-    def sample(self, *a: Any, **k: Any) -> None: ...
-    def block(self, *a: Any, **k: Any) -> None: ...
-    def event(self, *a: Any, **k: Any) -> None: ...
 
 
 class _Shifted(Trajectory):
@@ -59,20 +61,19 @@ class _Shifted(Trajectory):
         return y + self.shift, yd, ydd
 
 
-INIT_CHUNK = 1 << 16     # samples per stream() call during initialisation
+INIT_CHUNK = 1 << 16     # samples per stream() call of the open-loop lead-in
+HOOK_TICKS = 1000        # the tracking loop calls its hook every this many ticks
 
 
 @dataclass(frozen=True)
-class InitConfig:
-    """Full-loop initialisation (§3.2.1), played open loop at ``rate_hz``."""
+class StartConfig:
+    """Where tracking starts after the initialisation: the input is taken from the hold
+    (init's bottom) to ``start_v`` at ``rate_v_per_s`` and held ``hold_s`` ("a loop starting
+    from zero input", §3.4.1)."""
 
-    top_v: float = 10.0
-    bottom_v: float = -2.0
-    rate_v_per_s: float = 0.1
-    hold_s: float = 10.0
     start_v: float = 0.0
-    start_hold_s: float = 1.0
-    rate_hz: int | None = None       # None: the rate of what follows (see full_loop_initialise)
+    hold_s: float = 1.0
+    rate_v_per_s: float = 0.1
 
 
 @dataclass
@@ -91,71 +92,71 @@ class TrackResult:
     faults: list[str] = field(default_factory=list)
 
 
-def initialisation_waveform(c: InitConfig, rate_hz: int) -> np.ndarray:
-    """0 → top → bottom at rate_v_per_s, hold, → start_v, hold; sampled at rate_hz."""
-    fs = rate_hz
-    def ramp(a: float, b: float) -> np.ndarray:
-        n = max(1, int(round(abs(b - a) / c.rate_v_per_s * fs)))
-        return np.linspace(a, b, n + 1)[1:]
-    parts = [ramp(0.0, c.top_v), ramp(c.top_v, c.bottom_v), np.full(int(c.hold_s * fs), c.bottom_v)]
-    if c.start_v != c.bottom_v:
-        parts.append(ramp(c.bottom_v, c.start_v))
-    parts.append(np.full(max(1, int(c.start_hold_s * fs)), c.start_v))
-    return np.concatenate(parts)
+def full_loop_initialise(bridge: Bridge, init: InitConfig | None = InitConfig(), start: StartConfig = StartConfig(),
+                         *, rate_hz: int, rec: Any = None, u_min_v: float = -2.0, u_max_v: float = 10.0,
+                         progress: Progress | None = None, held_v: float | None = None,
+                         keep_armed: bool = False) -> float:
+    """The full-loop initialisation of ``piezo_hil.procedures.initialise`` (skipped with
+    ``init=None``: the stage is already initialised and held), then the way to the start input
+    and its hold, all open loop at ``rate_hz``. Returns the measured position at the end (µm).
 
-
-def full_loop_initialise(bridge: Bridge, c: InitConfig = InitConfig(), rec: Any = None,
-                         u_min_v: float = -2.0, u_max_v: float = 10.0, rate_hz: int | None = None) -> float:
-    """Play the initialisation open loop; returns the measured position at the end (µm).
-    The bridge is left configured and disarmed, holding ``c.start_v`` as its safe output.
-
-    Run it at the sample rate of the experiment that follows (``c.rate_hz`` or ``rate_hz``):
-    the emulated bridge starts a fresh twin when the sample rate is reconfigured, which
-    would lose the initialised state."""
-    rec = rec or _NullRecorder()
-    fs = c.rate_hz or rate_hz
-    if fs is None:
-        raise ValueError("full_loop_initialise: give the sample rate (InitConfig.rate_hz or rate_hz)")
-    bridge.configure(BridgeConfig(sample_rate_hz=fs, u_min_v=u_min_v, u_max_v=u_max_v,
-                                  safe_v=c.start_v))
-    u = initialisation_waveform(c, fs)
-    rec.event("phase", "full-loop initialisation", samples=int(u.size), rate_hz=fs)
-    bridge.arm()
-    last_y = np.empty(0)
-    try:
-        # in chunks: bounded memory, and the host never goes quiet long enough for the watchdog
-        for k in range(0, u.size, INIT_CHUNK):
-            chunk = u[k:k + INIT_CHUNK]
-            res = bridge.stream(chunk)
-            rec.block((k + np.arange(chunk.size)) / fs, chunk, res.y_um, res.true_um)
-            last_y = res.y_um
-    finally:
-        bridge.disarm()
-    return float(np.mean(last_y[-max(1, min(last_y.size, fs // 10)):]))
+    Run it at the sample rate of the tracking that follows: the emulated bridge starts a fresh
+    twin when the sample rate is reconfigured, which would lose the initialised state. The
+    bridge is left holding ``start.start_v`` (armed with ``keep_armed``, else disarmed with
+    that as its safe output)."""
+    rate_hz = int(rate_hz)
+    if init is not None and init.sample_rate_hz != rate_hz:
+        init = replace(init, sample_rate_hz=rate_hz)
+    ramp_rate = start.rate_v_per_s if init is None else init.rate_v_per_s
+    with OpenLoopSession(bridge, rate_hz=rate_hz, u_min_v=u_min_v, u_max_v=u_max_v, hold_v=start.start_v,
+                         rec=rec, progress=progress, chunk_s=INIT_CHUNK / rate_hz, keep_armed=keep_armed,
+                         held_v=held_v) as s:
+        if init is not None:
+            run_initialisation(s, init)
+        if s.last_u_v != start.start_v:
+            s.play(through([start.start_v], s.last_u_v, ramp_rate, rate_hz), "to the start input")
+        last = s.hold(start.hold_s, "start")
+    return float(np.mean(last.y_um[-max(1, min(last.y_um.size, rate_hz // 10)):]))
 
 
 def track(bridge: Bridge, ctrl: Controller, trajectory: Trajectory, rate_hz: int = 50_000,
           periods: float = 20.0, duration_s: float | None = None, initialise: InitConfig | None = InitConfig(),
           limits: TrajectoryLimits | None = None, v_max_um_s: float = 20_000.0,
           u_min_v: float = -2.0, u_max_v: float = 10.0, use_filter: bool = True,
-          anchor: bool = True, anchor_offset_um: float = 0.0, rec: Any = None) -> TrackResult:
+          anchor: bool = True, anchor_offset_um: float = 0.0, rec: Any = None,
+          start: StartConfig | None = None, held_v: float | None = None,
+          progress: Progress | None = None, hook: TickHook | None = None) -> TrackResult:
     """Track ``trajectory`` in servo mode. With ``anchor`` it is taken relative to the measured
     start position plus ``anchor_offset_um`` (the trajectory filter bridges the offset); a
-    margin above a start at the bottom of the range keeps the return leg within the input range."""
-    rec = rec or _NullRecorder()
+    margin above a start at the bottom of the range keeps the return leg within the input range.
+
+    ``start`` (default ``StartConfig()`` after an initialisation, nothing without) is the lead-in
+    to the start input. ``initialise=None`` skips the initialisation (the stage is already
+    initialised, held at ``held_v``); without a lead-in either, a bridge held armed at
+    ``rate_hz`` goes straight into servo mode. ``progress(phase, fraction)`` sees the lead-in; ``hook`` is
+    called every HOOK_TICKS ticks of tracking and may raise to stop it."""
+    rec = rec or NullRecorder()
     if duration_s is None:
         if trajectory.period_s is None:
             raise ValueError("track: give duration_s for a trajectory without a period")
         duration_s = periods * trajectory.period_s
-    start_v = initialise.start_v if initialise is not None else 0.0
-    if initialise is not None:
-        full_loop_initialise(bridge, initialise, rec, u_min_v, u_max_v, rate_hz=rate_hz)
+    if start is None and initialise is not None:
+        start = StartConfig()
+    start_v = start.start_v if start is not None else (held_v if held_v is not None else 0.0)
+    if start is not None:
+        full_loop_initialise(bridge, initialise, start, rate_hz=rate_hz,
+                             rec=rec, u_min_v=u_min_v, u_max_v=u_max_v, progress=progress, held_v=held_v,
+                             keep_armed=True)
     info = bridge.info
     if limits is None:
         lo, hi = info.y_range_um
         limits = TrajectoryLimits(lo, hi - 4 * info.y_lsb_um, v_max_um_s)   # below ADC saturation
-    bridge.configure(BridgeConfig(sample_rate_hz=rate_hz, u_min_v=u_min_v, u_max_v=u_max_v, safe_v=start_v))
-    bridge.arm()
+    cur = getattr(bridge, "config", None)
+    if not (bridge.phase == "armed" and cur is not None and int(cur.sample_rate_hz) == int(rate_hz)):
+        if bridge.phase == "armed":
+            bridge.disarm()
+        bridge.configure(BridgeConfig(sample_rate_hz=rate_hz, u_min_v=u_min_v, u_max_v=u_max_v, safe_v=start_v))
+        bridge.arm()
     try:
         first = bridge.servo_begin()
     except BridgeError:
@@ -195,6 +196,8 @@ def track(bridge: Bridge, ctrl: Controller, trajectory: Trajectory, rate_hz: int
     sample = rec.sample
     try:
         for k in range(n):
+            if hook is not None and k % HOOK_TICKS == 0:
+                hook(k, n)
             y = s.y_um
             if use_filter:
                 r = fstep(yr[k], yrd[k], yrdd[k], dt)

@@ -13,11 +13,13 @@ from piezo_hil.hal import open_bridge
 from piezo_hil.identification.dynamics import (PhysicalRanges, arc_bounds, arc_config_from_ranges,
                                                frequency_response, load_controller_config, ranges_from_step,
                                                save_controller_config, step_response)
-from piezo_hil.procedures.track import InitConfig, full_loop_initialise, track
+from piezo_hil.procedures.initialise import InitConfig
+from piezo_hil.procedures.track import StartConfig, full_loop_initialise, track
 from piezo_hil.trajectories import Sine
 
 # a faster initialisation than the thesis's 0.1 V/s, to keep the tests short
-QUICK_INIT = InitConfig(rate_v_per_s=10.0, hold_s=0.5, start_hold_s=0.2)
+QUICK_INIT = InitConfig(rate_v_per_s=10.0, hold_s=0.5)
+QUICK_START = StartConfig(hold_s=0.2)
 
 
 def test_bounds_from_the_thesis_ranges_reproduce_its_theta_bounds() -> None:
@@ -32,7 +34,7 @@ def test_bounds_from_the_thesis_ranges_reproduce_its_theta_bounds() -> None:
 
 def test_step_fit_finds_the_two_first_order_terms_on_the_twin() -> None:
     b = open_bridge("twin://?seed=2")
-    full_loop_initialise(b, QUICK_INIT, rate_hz=50_000)
+    full_loop_initialise(b, QUICK_INIT, QUICK_START, rate_hz=50_000)
     fit, t, y = step_response(b, step_v=2.0, rate_hz=50_000)
     b.close()
     # the thesis's stage: 0.82/(0.000152 s + 1) + 0.18/(0.00236 s + 1), ~1e-4 s delay (§3.2.2)
@@ -50,7 +52,7 @@ def test_step_fit_finds_the_two_first_order_terms_on_the_twin() -> None:
 
 def test_frequency_response_shows_the_resonance_and_a_flat_low_band() -> None:
     b = open_bridge("twin://?seed=3")
-    full_loop_initialise(b, QUICK_INIT, rate_hz=50_000)
+    full_loop_initialise(b, QUICK_INIT, QUICK_START, rate_hz=50_000)
     fr = frequency_response(b, offsets_v=(0.0, 2.0), freqs_hz=(20, 100, 300, 1000, 4800, 5100, 5400, 5800, 6500),
                             settle_s=0.01, measure_s=0.01)
     b.close()
@@ -80,7 +82,7 @@ def test_controller_config_round_trip_and_errors(tmp_path) -> None:  # type: ign
 def test_tracking_table_3_1_case_on_the_twin() -> None:
     b = open_bridge("twin://?seed=1")
     res = track(b, ARC(ARCConfig.thesis_ch3()), Sine(2.4, 100.0), rate_hz=50_000, periods=20,
-                initialise=QUICK_INIT)
+                initialise=QUICK_INIT, start=QUICK_START)
     b.close()
     m = res.metrics["measured"]
     # the thesis: e_M 50.4, L2 7.08, e_F 10.3 nm; acceptance: within 1.5x of L2 and e_F
