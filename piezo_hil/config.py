@@ -83,8 +83,9 @@ class RatesConfig:
 
     servo_hz: float = _f(0.0, "closed-loop rate (Hz); 0: by controller type (50 kHz, 10 kHz harmonic)",
                          lo=0.0, hi=200_000.0)
-    stream_hz: float = _f(10_000.0, "open-loop (initialisation, identification) sample rate (Hz)",
-                          lo=1.0, hi=200_000.0)
+    stream_hz: float = _f(0.0, "open-loop (initialisation, identification) sample rate (Hz); 0: the servo rate, "
+                               "so the initialised state carries into tracking (the twin restarts on a rate change)",
+                          lo=0.0, hi=200_000.0)
 
 
 @dataclass
@@ -105,15 +106,28 @@ class IdentifyConfig:
     loop_top_v: float = _f(7.0, "top of the major loop (V)", lo=-2.0, hi=12.0)
     rate_v_per_s: float = _f(0.1, "ramp rate of the major loop (V/s)", lo=0.0, lo_open=True, hi=100.0)
     poly_order: int = _f(4, "order of the shaping polynomial h1..hN (eq. 2.8)", lo=1, hi=8)
-    method: str = _f("robust", "fit method", choices=IDENTIFY_METHODS)
+    method: str = _f("robust", "fit method: robust (variable projection, no derivative of data) or derivative "
+                               "(eq. 2.13-2.14)", choices=IDENTIFY_METHODS)
+    model_file: str = _f(".piezo-hil/model.dahl.json", "where identify saves the model and later runs load it")
+
+
+@dataclass
+class FeedforwardSection:
+    """Open-loop tracking with the inverse model (§2.6): triangles at several speeds."""
+
+    span_um: float = _f(10.0, "span of the triangle (µm)", lo=0.0, lo_open=True, hi=1000.0)
+    speeds_um_s: list[float] = _f([0.2, 2.0, 40.0], "triangle speeds (µm/s); the thesis's 0.2, 2 and 40",
+                                  lo=0.0, lo_open=True, hi=1e6)
+    ramps: int = _f(4, "legs of the triangle (up, down, ...)", lo=2, hi=1000)
 
 
 @dataclass
 class PidConfig:
     """PID with a notch at the stage resonance. Starting values, not from the thesis: tune on the bench."""
 
-    kp: float = _f(0.05, "proportional gain (V/µm)", lo=0.0, hi=1e6)
-    ki: float = _f(300.0, "integral gain (V/(µm·s))", lo=0.0, hi=1e9)
+    kp: float = _f(0.5, "proportional gain (V/µm)", lo=0.0, hi=1e6)
+    ki: float = _f(10_000.0, "integral gain (V/(µm·s)); 10000 is about the most aggressive stable PI on the twin",
+                   lo=0.0, hi=1e9)
     kd: float = _f(0.0, "derivative gain (V·s/µm)", lo=0.0, hi=1e3)
     notch_hz: float = _f(5600.0, "notch centre (Hz); 0 disables it (§3.5.2: resonance near 5.6 kHz)",
                          lo=0.0, hi=100_000.0)
@@ -122,11 +136,17 @@ class PidConfig:
 
 @dataclass
 class SmcConfig:
-    """Sliding-mode control with a boundary layer. Starting values, not from the thesis."""
+    """Hysteresis-inverse feedforward + integral sliding mode (after Bashash & Jalili 2007).
+    Starting values, not from the thesis."""
 
-    lam: float = _f(2000.0, "sliding surface slope λ (1/s)", lo=0.0, lo_open=True, hi=1e7)
-    gain: float = _f(2.0, "switching gain (V)", lo=0.0, hi=100.0)
-    boundary_um: float = _f(0.02, "boundary-layer width (µm)", lo=0.0, lo_open=True, hi=100.0)
+    g_um_per_v: float = _f(1.1, "nominal static gain left once the inverse removed the hysteresis (µm/V)",
+                           lo=0.0, lo_open=True, hi=1000.0)
+    lam: float = _f(2 * math.pi * 150.0, "sliding surface slope λ (1/s)", lo=0.0, lo_open=True, hi=1e7)
+    kappa: float = _f(2 * math.pi * 300.0, "reaching-law gain κ (1/s)", lo=0.0, hi=1e7)
+    eta: float = _f(50.0, "switching gain η (µm/s)", lo=0.0, hi=1e7)
+    boundary_um: float = _f(0.01, "boundary-layer width φ (µm)", lo=0.0, lo_open=True, hi=100.0)
+    inverse: str = _f("dahl", "feedforward inverse: dahl (the identified model, if any) or linear (y/g)",
+                      choices=("dahl", "linear"))
 
 
 @dataclass
@@ -177,12 +197,15 @@ class TrajectoryConfig:
     kind: str = _f("sine", "trajectory kind", choices=TRAJECTORY_KINDS)
     amplitude_um: float = _f(1.2, "half the peak-to-peak span (µm)", lo=0.0, hi=1000.0, live=True)
     frequency_hz: float = _f(100.0, "fundamental frequency (Hz)", lo=0.0, lo_open=True, hi=5000.0, live=True)
-    offset_um: float = _f(0.0, "lowest point of the trajectory (µm)", lo=0.0, hi=1000.0, live=True)
+    offset_um: float = _f(0.0, "lowest point of the trajectory (µm), above the position it starts from "
+                               "(see start_v)", lo=0.0, hi=1000.0, live=True)
     periods: int = _f(20, "number of periods to track", lo=1, hi=1_000_000)
     profile: str = _f("a", "profile of Table 3.2 (kind = \"profile\")", choices=PROFILES)
     constant_velocity_fraction: float = _f(0.8, "share of a period at constant velocity (pseudo_triangle, §4.5.2)",
                                            lo=0.0, lo_open=True, hi=1.0)
     file: str = _f("", "CSV of t_s, y_um (kind = \"file\")")
+    start_v: float = _f(0.0, "input held before tracking starts (V); the trajectory is anchored at the position "
+                             "it gives, plus offset_um (§3.4.1: a loop starting from zero input)", lo=-2.0, hi=12.0)
 
 
 @dataclass
@@ -217,6 +240,7 @@ class Config:
     rates: RatesConfig = field(default_factory=RatesConfig)
     init: InitConfig = field(default_factory=InitConfig)
     identify: IdentifyConfig = field(default_factory=IdentifyConfig)
+    feedforward: FeedforwardSection = field(default_factory=FeedforwardSection)
     controller: ControllerConfig = field(default_factory=ControllerConfig)
     trajectory: TrajectoryConfig = field(default_factory=TrajectoryConfig)
     recording: RecordingConfig = field(default_factory=RecordingConfig)
@@ -486,6 +510,7 @@ def _check(cfg: Config, src: Mapping[str, str]) -> None:
     if not s.u_min_v < s.u_max_v:
         raise _err("stage.u_max_v", src, f"must be above stage.u_min_v ({_num(s.u_min_v)} V), got {_num(s.u_max_v)}")
     for key, v in (("stage.safe_v", s.safe_v), ("init.top_v", cfg.init.top_v), ("init.bottom_v", cfg.init.bottom_v),
+                   ("trajectory.start_v", cfg.trajectory.start_v),
                    ("identify.loop_bottom_v", cfg.identify.loop_bottom_v),
                    ("identify.loop_top_v", cfg.identify.loop_top_v)):
         if not s.u_min_v <= v <= s.u_max_v:

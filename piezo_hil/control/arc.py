@@ -170,6 +170,17 @@ class ARC:
         self._last: tuple[float, ...] = (0.0,) * len(TERM_NAMES)
         self.saturated = False
 
+    def set_gains(self, k: float | None = None, eps: float | None = None, d_max: float | None = None,
+                  gamma: Sequence[float] | None = None) -> None:
+        """Change the feedback gains live (between ticks); the bounds θmin/θmax stay as they are."""
+        self.cfg = self.cfg.with_(**{n: v for n, v in (("k", k), ("eps", eps), ("d_max", d_max),
+                                                         ("gamma", None if gamma is None else tuple(gamma)))
+                                     if v is not None})
+        self._k = self.cfg.k
+        self._inv4eps = 1.0 / (4.0 * self.cfg.eps)
+        self._dmax = self.cfg.d_max
+        self._gamma = list(self.cfg.gamma)
+
     # --- lifecycle --------------------------------------------------------
     def reset(self, y0_um: float, u0_v: float) -> None:
         """Start from the stage's current position and the input now applied."""

@@ -1,0 +1,401 @@
+"""The headline benchmark: every result row of the thesis, every controller, on the twin, in one go.
+
+    rows = run_bench(BenchOptions())              # or: piezo-hil bench, scripts/bench_tracking.py
+    print(format_table(rows)); Path("docs/results.md").write_text(markdown(rows, opts))
+
+What one run does:
+
+1. identifies the extended Dahl model on the twin's major loop (-2 → 7 → -2 V at 0.1 V/s after a
+   full-loop initialisation, 1 kHz), as ``piezo-hil identify`` does;
+2. for each rate and start input it needs (50 kHz for chapter 3, 10 kHz for chapter 4; 0 V or
+   -2 V), plays one full-loop initialisation (0 → 10 → -2 V at ``init_rate_v_per_s``, 10 s hold,
+   then to the start input and 1 s there) on a fresh twin and keeps a copy of that initialised
+   bridge (the twin is in-process, so the copy is the exact state);
+3. each row starts from its own copy, tracks ``periods`` periods in servo mode through the
+   Bridge, and reports L2[e], e_M, e_F (§3.4.3) and Table 3.3's max error % / MSE on the
+   measured and the true position, beside the thesis's figures;
+4. the per-tick cost of each controller: its ``step`` replayed over the run's own samples,
+   timed in this process (CPU-bound, noisy on a shared machine).
+
+The sensor-noise floor of e_F is measured the same way as e_F: the stage held still after the
+initialisation, max |y - mean y| over windows of two 100 Hz periods, mean over the windows.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from piezo_hil.control.arc import ARC, ARCConfig, ARCFeedforward, DisturbanceFeedforward
+from piezo_hil.control.harmonic import arc_displacement_harmonics, arc_time_harmonics
+from piezo_hil.control.pid import PID, PIDConfig
+from piezo_hil.control.smc import SlidingModeFF, SMCConfig
+from piezo_hil.hal import BridgeConfig, open_bridge
+from piezo_hil.metrics import TrackingMetrics
+from piezo_hil.models.dahl import DahlModel, DahlParams
+from piezo_hil.procedures.initialise import InitConfig
+from piezo_hil.procedures.track import StartConfig, full_loop_initialise, track
+from piezo_hil.trajectories import PseudoTriangle, Sine, Trajectory, table_3_2
+
+Thesis = tuple[float | None, float | None, float | None]     # e_M, L2, e_F (nm)
+
+
+@dataclass(frozen=True)
+class BenchOptions:
+    init_rate_v_per_s: float = 0.1      # the thesis's; larger is faster and still a full loop
+    hold_s: float = 10.0
+    periods: float = 20.0
+    seed: int = 1
+    url: str = "twin://"
+    rows: tuple[str, ...] = ()          # substrings of row names to keep (empty: all)
+    cost_ticks: int = 20_000
+
+
+@dataclass
+class Row:
+    case: str                            # the thesis's case (groups rows)
+    controller: str
+    make: Callable[[DahlParams], Any]
+    traj: Trajectory
+    rate_hz: int
+    thesis: Thesis = (None, None, None)
+    start_v: float = 0.0
+    anchor_offset_um: float = 0.0
+    table33: tuple[str, str] | None = None   # (Bashash & Jalili max% / MSE, thesis ARC + Dahl FF max% / MSE)
+    periods: float | None = None             # None: BenchOptions.periods
+
+
+@dataclass
+class RowResult:
+    row: Row
+    measured: TrackingMetrics | None = None
+    true: TrackingMetrics | None = None
+    cost_us: float | None = None
+    wall_s: float = 0.0
+    error: str | None = None
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def name(self) -> str:
+        return f"{self.row.case} | {self.row.controller}"
+
+
+# --- controllers (the settings the control docs explain) ------------------------------------------
+def _scaled(cfg: ARCConfig, span_um: float) -> ARCConfig:
+    """Γ of the first three entries scaled by (2.4/span)²: the thesis's Γ is for a 2.4 µm span and the
+    regressor grows with the span."""
+    s = (2.4 / span_um) ** 2
+    g = cfg.gamma
+    return cfg.with_(gamma=(g[0] * s, g[1] * s, g[2] * s) + tuple(g[3:]))
+
+
+def arc_thesis(_p: DahlParams) -> ARC:
+    return ARC(ARCConfig.thesis_ch3())
+
+
+def arc_span(span_um: float) -> Callable[[DahlParams], ARC]:
+    return lambda _p: ARC(_scaled(ARCConfig.thesis_ch3(), span_um))
+
+
+def arc_dahl(span_um: float) -> Callable[[DahlParams], ARC]:
+    """§3.5: ARC + Dahl disturbance feedforward. With the hysteresis fed forward the slope the ARC
+    sees is the model's k, so the bounds come from ku = (0.7, 1.2)·k (§3.4.1's way)."""
+    from piezo_hil.identification.dynamics import PhysicalRanges, arc_config_from_ranges
+
+    def make(p: DahlParams) -> ARC:
+        cfg = arc_config_from_ranges(PhysicalRanges(ku=(0.7 * p.k, 1.2 * p.k), offset=1.0))
+        model = DahlModel(p)
+        model.reset_initialised()           # the state the full-loop initialisation leaves
+        return ARCFeedforward(_scaled(cfg, span_um), DisturbanceFeedforward.from_dahl(model))
+    return make
+
+
+def arc_time(freq_hz: float, harmonics: Sequence[int] = (1, 3, 5)) -> Callable[[DahlParams], ARC]:
+    return lambda _p: arc_time_harmonics(freq_hz, tuple(harmonics))
+
+
+def arc_time_tuned(freq_hz: float) -> Callable[[DahlParams], ARC]:
+    """Time harmonics 1..5 (even ones too: the twin's loop is asymmetric, so 200 Hz dominates the
+    error), slower adaptation (Γ = 4, 4e5, 4e5, 2e6, harmonics 3e5) and k = 6000."""
+    def make(_p: DahlParams) -> ARC:
+        hs = (1, 2, 3, 4, 5)
+        cfg = ARCConfig.thesis_ch4(hs)
+        cfg = cfg.with_(k=6000.0, gamma=(4.0, 4e5, 4e5, 2e6) + (3e5,) * 10,
+                        theta_min=cfg.theta_min[:4] + (-500.0,) * 10, theta_max=cfg.theta_max[:4] + (500.0,) * 10)
+        return arc_time_harmonics(freq_hz, hs, cfg)
+    return make
+
+
+def arc_disp(span_um: float) -> Callable[[DahlParams], ARC]:
+    """§4.6, first harmonic of displacement over twice the span, Γ scaled for the larger regressor."""
+    def make(_p: DahlParams) -> ARC:
+        s = (2.4 / span_um) ** 2
+        base = ARCConfig.thesis_ch4((1,))
+        g = base.gamma
+        cfg = base.with_(gamma=(g[0] * s, g[1] * s, g[2] * s, g[3], 2e5, 2e5),
+                         theta_min=base.theta_min[:4] + (-500.0,) * 2, theta_max=base.theta_max[:4] + (500.0,) * 2)
+        return arc_displacement_harmonics(2.0 * span_um, cfg=cfg)
+    return make
+
+
+def pid(_p: DahlParams) -> PID:
+    return PID(PIDConfig())
+
+
+def smc_linear(_p: DahlParams) -> SlidingModeFF:
+    return SlidingModeFF(SMCConfig(g_um_per_v=1.1))
+
+
+def smc_dahl(p: DahlParams) -> SlidingModeFF:
+    """Bashash & Jalili's structure: the hysteresis inverse (here the identified Dahl model) ahead of
+    an integral sliding mode designed on the gain left once the inverse removed the hysteresis."""
+    model = DahlModel(p)
+    model.reset_initialised()
+    return SlidingModeFF(SMCConfig(g_um_per_v=p.k), model)
+
+
+# --- the rows -----------------------------------------------------------------------------------
+T31 = "2.4 um 100 Hz sine, 50 kHz (Table 3.1)"
+T452 = "2.4 um 100 Hz sine, 10 kHz (§4.5.2)"
+TRI = "2.4 um 50 Hz pseudo-triangle, 10 kHz (§4.5.2)"
+D9 = "9 um 100 Hz sine, 10 kHz (§4.6.2)"
+S10 = "10 um 100 Hz sine, 50 kHz (§3.5.1)"
+TABLE_3_3 = {  # profile: (Bashash & Jalili max % / MSE, thesis ARC + Dahl FF max % / MSE)
+    "a": ("1.04 / 0.03", "1.1 / 3.7e-5"), "b": ("0.84 / 0.02", "0.76 / 4.0e-5"),
+    "c": ("1.40 / 0.03", "2.4 / 1.1e-4"), "d": ("1.16 / 0.02", "1.9 / 5.5e-5"),
+    "e": ("2.32 / 0.07", "4.2 / 1.8e-5"), "f": ("1.83 / 0.03", "3.0 / 7.0e-5"),
+}
+
+
+def all_rows() -> list[Row]:
+    sine = Sine(2.4, 100.0)
+    rows = [
+        Row(T31, "ARC", arc_thesis, sine, 50_000, (50.4, 7.08, 10.3)),
+        Row(T31, "ARC + Dahl FF", arc_dahl(2.4), sine, 50_000),
+        Row(T31, "PID + notch (baseline)", pid, sine, 50_000),
+        Row(T31, "SMC + Dahl inverse (baseline)", smc_dahl, sine, 50_000),
+        Row(T31, "SMC + linear inverse (baseline)", smc_linear, sine, 50_000),
+        Row(T452, "ARC + time harmonics 1,3,5", arc_time(100.0), sine, 10_000, (33.6, 4.36, 3.07)),
+        Row(T452, "ARC + time harmonics 1..5, twin-tuned", arc_time_tuned(100.0), sine, 10_000, (33.6, 4.36, 3.07)),
+        Row(T452, "ARC", arc_thesis, sine, 10_000),
+        Row(T452, "PID + notch (baseline)", pid, sine, 10_000),
+        Row(TRI, "ARC + time harmonics 1,3,5", arc_time(50.0), PseudoTriangle(2.4, 50.0), 10_000,
+            (None, None, 7.22)),
+        Row(TRI, "ARC", arc_thesis, PseudoTriangle(2.4, 50.0), 10_000),
+        Row(D9, "ARC + displacement harmonic 1", arc_disp(9.0), Sine(9.0, 100.0), 10_000, (None, None, 23.0),
+            start_v=-2.0, anchor_offset_um=1.5),
+        Row(D9, "ARC", arc_span(9.0), Sine(9.0, 100.0), 10_000, start_v=-2.0, anchor_offset_um=1.5),
+        Row(S10, "ARC + Dahl FF", arc_dahl(10.0), Sine(10.0, 100.0), 50_000, (None, None, 16.0),
+            start_v=-2.0, anchor_offset_um=1.5),
+        Row(S10, "ARC", arc_span(10.0), Sine(10.0, 100.0), 50_000, start_v=-2.0, anchor_offset_um=1.5),
+        Row(S10, "SMC + Dahl inverse (baseline)", smc_dahl, Sine(10.0, 100.0), 50_000,
+            start_v=-2.0, anchor_offset_um=1.5),
+    ]
+    for prof, (bj, th) in TABLE_3_3.items():
+        traj = table_3_2(prof)
+        span = 6.0 if prof in "ace" else 8.0
+        case = f"Table 3.3 ({prof}) {traj.name.split('(')[0].strip()}, 50 kHz"
+        case = f"Table 3.3 profile ({prof}), 50 kHz"
+        per = max(4.0, math.ceil(2.0 / (traj.period_s or 1.0)))
+        rows.append(Row(case, "ARC + Dahl FF", arc_dahl(span), traj, 50_000, start_v=-2.0, anchor_offset_um=1.5,
+                        table33=(bj, th), periods=per))
+        rows.append(Row(case, "SMC + Dahl inverse (baseline)", smc_dahl, traj, 50_000, start_v=-2.0,
+                        anchor_offset_um=1.5, table33=(bj, th), periods=per))
+    return rows
+
+
+# --- running ------------------------------------------------------------------------------------
+def identify_model(opts: BenchOptions, rate_hz: int = 1000) -> DahlParams:
+    """The twin's extended Dahl model from its major loop -2 → 7 → -2 V at 0.1 V/s after a full-loop
+    initialisation (the procedure of ``piezo-hil identify``)."""
+    from piezo_hil.identification.hysteresis import fit_outer_loop, outer_loop
+
+    b = open_bridge(f"{opts.url}?seed={opts.seed}")
+    try:
+        full_loop_initialise(b, InitConfig(rate_v_per_s=opts.init_rate_v_per_s, hold_s=opts.hold_s),
+                             StartConfig(start_v=-2.0, hold_s=0.0), rate_hz=rate_hz)
+        b.configure(BridgeConfig(sample_rate_hz=rate_hz, safe_v=-2.0))
+        b.arm()
+        n = int(round(9.0 / 0.1 * rate_hz))
+        u = np.concatenate([np.linspace(-2.0, 7.0, n + 1), np.linspace(7.0, -2.0, n + 1)[1:]])
+        y = b.stream(u).y_um
+        b.disarm()
+    finally:
+        b.close()
+    return fit_outer_loop(outer_loop(np.arange(u.size) / rate_hz, u, y, "twin major loop")).params
+
+
+def initialised_bridge(opts: BenchOptions, rate_hz: int, start_v: float) -> Any:
+    """A fresh twin after the full-loop initialisation at ``rate_hz``, held (disarmed, safe output =
+    the start input, so nothing moves) at ``start_v``."""
+    b = open_bridge(f"{opts.url}?seed={opts.seed}")
+    full_loop_initialise(b, InitConfig(rate_v_per_s=opts.init_rate_v_per_s, hold_s=opts.hold_s),
+                         StartConfig(start_v=start_v, hold_s=1.0), rate_hz=rate_hz)
+    return b
+
+
+def controller_cost_us(make: Callable[[DahlParams], Any], params: DahlParams, res: Any, rate_hz: int,
+                       ticks: int) -> float:
+    """Per-tick cost of ``step`` (µs), replayed over the run's own measurements and references."""
+    ctrl = make(params)
+    n = min(ticks, res.y_um.size)
+    y = res.y_um[:n].tolist()
+    yd = res.yd_um[:n]
+    ydd = (np.gradient(yd) * rate_hz).tolist()
+    yd_l = yd.tolist()
+    dt = 1.0 / rate_hz
+    ctrl.reset(y[0], float(res.u0_v))
+    step = ctrl.step
+    t0 = time.perf_counter()
+    for k in range(n):
+        step(y[k], (yd_l[k], ydd[k], 0.0), dt)
+    return (time.perf_counter() - t0) / n * 1e6
+
+
+def noise_floor_nm(bridge: Any, rate_hz: int, start_v: float, period_s: float = 0.01) -> float:
+    b = copy.deepcopy(bridge)
+    b.configure(BridgeConfig(sample_rate_hz=rate_hz, safe_v=start_v))
+    b.arm()
+    y = b.stream(np.full(int(2.0 * rate_hz), start_v)).y_um[int(0.5 * rate_hz):]
+    b.disarm()
+    b.close()
+    n = int(round(2 * period_s * rate_hz))
+    w = y[: (y.size // n) * n].reshape(-1, n)
+    w = w - w.mean(axis=1, keepdims=True)   # creep drift is slow: remove each window's mean
+    return float(np.mean(np.max(np.abs(w), axis=1)) * 1e3)
+
+
+@dataclass
+class BenchRun:
+    opts: BenchOptions
+    results: list[RowResult]
+    noise_floor_nm: dict[int, float]
+    model: DahlParams | None
+    wall_s: float
+
+
+def run_bench(opts: BenchOptions = BenchOptions(), rows: list[Row] | None = None,
+              progress: Callable[[str, int, int], None] | None = None,
+              should_stop: Callable[[], bool] | None = None) -> BenchRun:
+    """Run the rows (all by default, filtered by ``opts.rows``); a row that fails is reported, the
+    others still run. ``progress(name, i, n)`` before each row; ``should_stop()`` ends early."""
+    t_start = time.perf_counter()
+    rows = all_rows() if rows is None else rows
+    if opts.rows:
+        rows = [r for r in rows if any(s.lower() in f"{r.case} | {r.controller}".lower() for s in opts.rows)]
+    if progress:
+        progress("identifying the model", 0, len(rows) + 1)
+    params = identify_model(opts)
+    held: dict[tuple[int, float], Any] = {}
+    out: list[RowResult] = []
+    for i, r in enumerate(rows):
+        if should_stop is not None and should_stop():
+            break
+        if progress:
+            progress(f"{r.case} | {r.controller}", i + 1, len(rows) + 1)
+        key = (r.rate_hz, r.start_v)
+        t0 = time.perf_counter()
+        rr = RowResult(r)
+        try:
+            if key not in held:
+                held[key] = initialised_bridge(opts, *key)
+            b = copy.deepcopy(held[key])
+            try:
+                res = track(b, r.make(params), r.traj, rate_hz=r.rate_hz, periods=r.periods or opts.periods,
+                            initialise=None, start=None, held_v=r.start_v, anchor_offset_um=r.anchor_offset_um)
+            finally:
+                b.close()
+            rr.measured, rr.true = res.metrics.get("measured"), res.metrics.get("true")
+            rr.cost_us = controller_cost_us(r.make, params, res, r.rate_hz, opts.cost_ticks)
+        except Exception as exc:  # noqa: BLE001 - a failing row is reported, the others still run
+            rr.error = f"{type(exc).__name__}: {exc}"
+        rr.wall_s = time.perf_counter() - t0
+        out.append(rr)
+    floors = {}
+    for fs in sorted({k[0] for k in held}):
+        key = (fs, 0.0) if (fs, 0.0) in held else next(k for k in held if k[0] == fs)
+        floors[fs] = noise_floor_nm(held[key], fs, key[1])
+    for b in held.values():
+        b.close()
+    return BenchRun(opts, out, floors, params, time.perf_counter() - t_start)
+
+
+# --- output -------------------------------------------------------------------------------------
+def _f(v: float | None, fmt: str = ".3g") -> str:
+    return "–" if v is None or (isinstance(v, float) and not math.isfinite(v)) else format(v, fmt)
+
+
+def _indices(m: TrackingMetrics | None) -> str:
+    if m is None:
+        return "–"
+    return f"{m.e_M_nm:.1f} / {m.L2_nm:.2f} / {m.e_F_nm:.2f}"
+
+
+def _t33(m: TrackingMetrics | None) -> str:
+    return "–" if m is None else f"{m.max_error_pct:.2f} / {m.mse_um2:.1e}"
+
+
+def table_rows(run: BenchRun) -> list[list[str]]:
+    lines = []
+    for rr in run.results:
+        r = rr.row
+        if r.table33:
+            thesis = f"{r.table33[1]} (B&J: {r.table33[0]})"
+            meas, true = _t33(rr.measured), _t33(rr.true)
+        else:
+            thesis = " / ".join(_f(v) for v in r.thesis) if any(v is not None for v in r.thesis) else "–"
+            meas, true = _indices(rr.measured), _indices(rr.true)
+        if rr.error:
+            meas, true = f"failed: {rr.error[:60]}", "–"
+        lines.append([r.case, r.controller, thesis, meas, true, _f(rr.cost_us, ".1f")])
+    return lines
+
+
+HEADER = ["case", "controller", "thesis", "ours, measured", "ours, true position", "µs/tick"]
+
+
+def format_table(run: BenchRun) -> str:
+    rows = [HEADER] + table_rows(run)
+    w = [max(len(r[i]) for r in rows) for i in range(len(HEADER))]
+    out = [" | ".join(c.ljust(w[i]) for i, c in enumerate(r)) for r in rows]
+    out.insert(1, "-+-".join("-" * x for x in w))
+    return "\n".join(out)
+
+
+def markdown(run: BenchRun) -> str:
+    o = run.opts
+    lines = [
+        "# Tracking results on the twin beside the thesis",
+        "",
+        "Produced by `piezo-hil bench` (the same code as `scripts/bench_tracking.py`): one run, on the "
+        "emulated twin (`twin://`), every row from a full-loop initialisation "
+        f"(0 → 10 → -2 V at {o.init_rate_v_per_s:g} V/s, {o.hold_s:g} s hold, then 1 s at the start input), "
+        f"at the thesis's rates, {o.periods:g} periods per sine row, seed {o.seed}.",
+        "",
+        "Errors e_M / L2[e] / e_F in nm (§3.4.3: max |e|, RMS, max |e| over the last two periods); Table 3.3 "
+        "rows give max error in % of the range / MSE in µm², and the thesis column shows its ARC + Dahl "
+        "feedforward figures with Bashash & Jalili's (B&J) beside them. *measured* is what the sensor "
+        "reports (what the thesis reports); *true position* is the twin's noise-free displacement, which "
+        "no bench has. µs/tick: the controller's `step` alone, replayed in this process over the run's "
+        "samples (a shared 2-core machine: noisy).",
+        "",
+        "| " + " | ".join(HEADER) + " |",
+        "|" + "|".join("---" for _ in HEADER) + "|",
+    ]
+    for r in table_rows(run):
+        lines.append("| " + " | ".join(c.replace("|", "/") for c in r) + " |")
+    lines += ["", "Sensor-noise floor of e_F (stage held after the initialisation, max |y - mean| over two "
+                  "100 Hz periods, mean over windows): "
+              + ", ".join(f"{v:.2f} nm at {fs // 1000} kHz" for fs, v in run.noise_floor_nm.items()) + "."]
+    if run.model is not None:
+        p = run.model
+        lines += ["", f"Identified Dahl model of the twin: k = {p.k:.4g} µm/V, σ = {p.sigma:.4g} 1/µm, "
+                      f"h = {', '.join(f'{h:.3g}' for h in p.h)}."]
+    lines += ["", f"Whole run: {run.wall_s:.0f} s wall."]
+    return "\n".join(lines) + "\n"

@@ -1,0 +1,109 @@
+"""From the validated configuration to the objects a tracking run uses: trajectory and controller.
+
+    traj = build_trajectory(cfg)                 # [trajectory]
+    ctrl = build_controller(cfg, traj, params)   # [controller]; params: the identified Dahl model
+
+``trajectory.amplitude_um`` is half the peak-to-peak span (a sine spans 2·amplitude), and the
+trajectory starts at 0: tracking anchors it at the stage's measured start position plus
+``trajectory.offset_um``.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from piezo_hil.config import Config
+from piezo_hil.control.arc import ARC, ARCConfig, ARCFeedforward, DisturbanceFeedforward
+from piezo_hil.control.harmonic import DisplacementHarmonics, TimeHarmonics
+from piezo_hil.control.pid import PID, Notch, PIDConfig
+from piezo_hil.control.smc import SlidingModeFF, SMCConfig
+from piezo_hil.errors import ConfigError, DataError
+from piezo_hil.models.dahl import DahlModel, DahlParams
+from piezo_hil.trajectories import PseudoTriangle, Sine, Square, Trajectory, from_file, table_3_2
+
+
+def build_trajectory(cfg: Config) -> Trajectory:
+    t = cfg.trajectory
+    if t.kind == "sine":
+        return Sine(2.0 * t.amplitude_um, t.frequency_hz)
+    if t.kind == "profile":
+        return table_3_2(t.profile)
+    if t.kind == "pseudo_triangle":
+        # amplitude is half the whole span; the constant-velocity part is span·f_cv/(1 + ...)
+        tri = PseudoTriangle(1.0, t.frequency_hz, t.constant_velocity_fraction)
+        return PseudoTriangle(2.0 * t.amplitude_um / tri.span_um, t.frequency_hz, t.constant_velocity_fraction)
+    if t.kind == "square":
+        return Square(0.0, 2.0 * t.amplitude_um, 1.0 / t.frequency_hz)
+    if t.kind == "file":
+        if not t.file:
+            raise ConfigError("config key 'trajectory.file': needs a CSV path when trajectory.kind = \"file\"")
+        return from_file(t.file)
+    raise ConfigError(f"config key 'trajectory.kind': {t.kind!r} is not a trajectory kind")
+
+
+def arc_config(cfg: Config) -> ARCConfig:
+    c = cfg.controller
+    assert c.k is not None and c.epsilon is not None and c.d_max is not None
+    return ARCConfig(theta0=tuple(c.theta0 or ()), theta_min=tuple(c.theta_min or ()),
+                     theta_max=tuple(c.theta_max or ()), gamma=tuple(c.gamma or ()), k=c.k, eps=c.epsilon,
+                     d_max=c.d_max, u_min_v=cfg.stage.u_min_v, u_max_v=cfg.stage.u_max_v)
+
+
+def _fundamental_hz(cfg: Config, traj: Trajectory) -> float:
+    if traj.period_s:
+        return 1.0 / traj.period_s
+    return cfg.trajectory.frequency_hz
+
+
+class _NoFeedforward:
+    """Stands in for the model when only the controller's names are wanted."""
+
+    def step(self, y_um: float) -> float:
+        return 0.0
+
+
+def build_controller(cfg: Config, traj: Trajectory, params: DahlParams | None = None) -> Any:
+    """The controller of ``controller.type``, with the thesis's settings unless overridden."""
+    c = cfg.controller
+    s = cfg.stage
+    if c.type == "arc":
+        return ARC(arc_config(cfg))
+    if c.type == "arc_dahl":
+        if params is None:
+            raise DataError("controller arc_dahl needs the identified hysteresis model: run `piezo-hil identify`")
+        model = DahlModel(params)
+        model.reset_initialised()        # the state a full-loop initialisation leaves (§2.2.3)
+        return ARCFeedforward(arc_config(cfg), DisturbanceFeedforward.from_dahl(model))
+    if c.type == "arc_harmonic_time":
+        return ARC(arc_config(cfg), TimeHarmonics(_fundamental_hz(cfg, traj), tuple(c.harmonics or ())))
+    if c.type == "arc_harmonic_disp":
+        span = getattr(traj, "span_um", None) or 2.0 * cfg.trajectory.amplitude_um
+        period = c.displacement_period_um or 2.0 * span
+        return ARC(arc_config(cfg), DisplacementHarmonics(period, tuple(c.harmonics or ())))
+    if c.type == "pid":
+        p = c.pid
+        notches = (Notch(p.notch_hz, 2.0 * p.notch_zeta * p.notch_hz),) if p.notch_hz > 0 else ()
+        return PID(PIDConfig(kp=p.kp, ki=p.ki, kd=p.kd, notches=notches, u_min_v=s.u_min_v, u_max_v=s.u_max_v))
+    if c.type == "smc":
+        m = c.smc
+        ff = None
+        if m.inverse == "dahl" and params is not None:
+            model = DahlModel(params)
+            model.reset_initialised()
+            ff = model
+        return SlidingModeFF(SMCConfig(g_um_per_v=m.g_um_per_v, lam=m.lam, kappa=m.kappa, eta=m.eta,
+                                       phi_um=m.boundary_um, u_min_v=s.u_min_v, u_max_v=s.u_max_v), ff)
+    raise ConfigError(f"config key 'controller.type': {c.type!r} is not a controller")
+
+
+def controller_names(cfg: Config) -> tuple[tuple[str, ...], tuple[str, ...]]:
+    """(term_names, theta_names) of the configured controller, for the recording's layout."""
+    try:
+        traj = build_trajectory(cfg)
+    except Exception:  # noqa: BLE001 - names only; the job reports a bad trajectory itself
+        traj = Sine(1.0, 100.0)
+    if cfg.controller.type == "arc_dahl":
+        ctrl: Any = ARCFeedforward(arc_config(cfg), _NoFeedforward())
+    else:
+        ctrl = build_controller(cfg, traj, None)
+    return tuple(ctrl.term_names), tuple(ctrl.theta_names)
