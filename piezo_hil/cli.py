@@ -185,6 +185,18 @@ def build_parser() -> argparse.ArgumentParser:
                             epilog=_exit_codes_epilog())
         if name in ("track", "run", "feedforward", "bench"):
             _trajectory_options(sp)
+        if name == "identify":
+            sp.add_argument("--from", dest="loop_file", metavar="FILE",
+                            help="fit a recorded loop instead of running it: a CSV with columns t_s, u_v, y_um, "
+                                 "or an MCAP recorded by `piezo-hil identify` (no bridge is opened)")
+        if name == "validate":
+            sp.add_argument("--experiments", metavar="NAME,...",
+                            help="only these §2.5 experiments: first-order-ascending, first-order-descending, "
+                                 "decreasing-amplitude, minor-loops, unmatched (default: all)")
+        if name == "bench":
+            sp.add_argument("--rows", metavar="WORD,...", help="only the rows whose case or controller contains "
+                                                             "one of these words (e.g. 'Table 3.1,PID')")
+            sp.add_argument("--out", metavar="FILE.md", help="also write the table as markdown to FILE.md")
     r = sub.add_parser("report", parents=[common], formatter_class=_formatter, epilog=_exit_codes_epilog(),
                        help="tables and figures (L2[e], e_M, e_F) from recorded runs",
                        description="Compute the tracking indices and plots of recorded MCAP runs.")
@@ -332,6 +344,13 @@ class _App:
             return self.run_job("report", {"inputs": a.inputs, "out": a.out})
         if cmd == "replay":
             return self.run_job("replay", {"input": a.input, "speed": a.speed})
+        if cmd == "identify":
+            return self.run_job(cmd, {"file": a.loop_file} if a.loop_file else {})
+        if cmd == "validate":
+            return self.run_job(cmd, {"experiments": [e.strip() for e in a.experiments.split(",") if e.strip()]}
+                                if a.experiments else {})
+        if cmd == "bench":
+            return self.run_job(cmd, {"rows": a.rows or "", "out": a.out})
         return self.run_job(cmd, {})
 
     # -- shared pieces --
@@ -348,10 +367,19 @@ class _App:
         print(f"{outcome['name']}: {outcome['status']}", file=self.out)
         for step, res in (outcome.get("results") or {}).items():
             for k, v in (res or {}).items():
-                if isinstance(v, (int, float, str, bool)) or v is None:
+                if isinstance(v, str) and "\n" in v:
+                    print(f"  {step}.{k}:\n{v}", file=self.out)
+                elif isinstance(v, (int, float, str, bool)) or v is None:
                     print(f"  {step}.{k} = {v}", file=self.out)
         for r in outcome.get("recordings") or []:
-            print(f"  recording: {r}", file=self.out)
+            if isinstance(r, dict) and r.get("path"):
+                lost = f", {r['lost']} lost" if r.get("lost") else ""
+                print(f"  recording: {r['path']} ({r.get('name', '')}: {r.get('samples', 0)} samples{lost})",
+                      file=self.out)
+            elif isinstance(r, dict) and not r.get("path") and not r.get("samples"):
+                continue
+            else:
+                print(f"  recording: {r}", file=self.out)
 
     # -- commands --
     def cmd_config(self) -> int:
@@ -369,7 +397,7 @@ class _App:
         cfg = self.config()
         specs = self.registry.resolve(name)       # NotAvailable before anything is opened
         bridge = None
-        if any(s.needs_bridge for s in specs):
+        if any(s.needs_bridge for s in specs) and not (name == "identify" and job_args.get("file")):
             bridge = self.bridge_factory(cfg.bridge.url, cfg)
         old = _install_sigterm()
         try:

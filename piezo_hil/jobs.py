@@ -20,11 +20,12 @@ closed, and the stage state is marked unknown.
 
 from __future__ import annotations
 
+import contextlib
 import datetime as _dt
 import threading
 import traceback
 from dataclasses import asdict, dataclass, field, is_dataclass
-from typing import Any, Callable, Mapping, Protocol
+from typing import Any, Callable, Iterator, Mapping, Protocol
 
 from piezo_hil.config import Config
 from piezo_hil.errors import LifecycleError, PiezoHilError
@@ -229,7 +230,8 @@ KNOWN_JOBS: tuple[tuple[str, str, bool, bool, bool], ...] = (
     ("validate", "check the identified model on minor loops (§2.5)", True, True, False),
     ("feedforward", "open-loop tracking with the inverse model (§2.6)", True, True, False),
     ("track", "closed-loop tracking of the configured trajectory (ch. 3–4)", True, True, True),
-    ("bench", "the benchmark suite: every controller on the thesis's trajectories", True, True, False),
+    ("bench", "the benchmark suite: every controller on the thesis's trajectories (on the twin)", False, False,
+     False),
     ("report", "tables and figures from recorded runs", False, False, False),
     ("replay", "replay a recorded run into Rerun", False, False, False),
     ("twin-serve", "serve the emulated bridge on a pty or TCP port", False, False, False),
@@ -237,21 +239,59 @@ KNOWN_JOBS: tuple[tuple[str, str, bool, bool, bool], ...] = (
 )
 
 
-def default_registry() -> JobRegistry:
-    """Every job the CLI knows, with the procedures this build provides wired in."""
+def declared_registry() -> JobRegistry:
+    """Every job the CLI knows, declared, none wired (tests wire their own)."""
     reg = JobRegistry()
     for name, summary, bridge, records, live in KNOWN_JOBS:
         reg.declare(name, summary, needs_bridge=bridge, records=records, live=live)
     reg.sequence("run", ("init", "identify", "track"), "the main job: initialise, identify, track")
-    # --- wiring: one line per procedure, e.g.
-    # from piezo_hil.procedures import jobs as P; reg.register("init", P.init_job)
+    return reg
+
+
+def default_registry() -> JobRegistry:
+    """Every job the CLI knows, with the procedures of piezo_hil.procedures.jobs wired in."""
+    reg = declared_registry()
+    from piezo_hil.procedures.jobs import register_all
+    register_all(reg)
     return reg
 
 
 def default_recorder_factory(name: str, config: Config, bridge: Any) -> Any:
-    """The recorder of one job step. Wiring point for the telemetry publisher
-    (MCAP/Rerun sinks from config.recording); until then runs are not recorded."""
-    return NullRecorder()
+    """The recorder of one job step: the telemetry publisher with an MCAP sink (one file per step
+    under ``recording.mcap_dir``) and, for tracking, the Rerun sink of ``recording.rerun``
+    (spawn a viewer, connect to ``rerun_target``, or save to the ``rerun_target`` .rrd)."""
+    import functools
+    from pathlib import Path
+
+    from piezo_hil.config import config_to_dict, servo_rate_hz
+    from piezo_hil.telemetry import Publisher
+    r = config.recording
+    sinks: list[Any] = []
+    if r.mcap:
+        from piezo_hil.telemetry.mcap_sink import McapSink
+        Path(r.mcap_dir).mkdir(parents=True, exist_ok=True)
+        sinks.append(functools.partial(McapSink, r.mcap_dir))
+    if name == "track" and r.rerun != "off":
+        from piezo_hil.telemetry.rerun_sink import RerunSink
+        kw: dict[str, Any] = ({"save": r.rerun_target} if r.rerun == "save" else
+                              {"connect_url": r.rerun_target or "rerun+http://127.0.0.1:9876/proxy"}
+                              if r.rerun == "connect" else {"spawn": True})
+        sinks.append(functools.partial(RerunSink, **kw))
+    if not sinks:
+        return NullRecorder()
+    terms: tuple[str, ...] = ()
+    thetas: tuple[str, ...] = ()
+    rate: float | None = None
+    if name == "track":
+        from piezo_hil.procedures.build import controller_names
+        terms, thetas = controller_names(config)
+        rate = servo_rate_hz(config)
+    info = None
+    if bridge is not None and getattr(bridge, "info", None) is not None:
+        as_dict = getattr(bridge.info, "as_dict", None)
+        info = as_dict() if callable(as_dict) else None
+    return Publisher(sinks).begin_run(name, config=config_to_dict(config), bridge_info=info,
+                                      term_names=terms, theta_names=thetas, sample_rate_hz=rate)
 
 
 # --- running ---------------------------------------------------------------------------------
@@ -274,6 +314,36 @@ class JobOutcome:
                            r if isinstance(r, (str, int, float, dict, list, type(None))) else str(r)
                            for r in self.recordings]
         return d
+
+
+@contextlib.contextmanager
+def keepalive(bridge: Any, watchdog_s: float, *, raise_errors: bool = True) -> Iterator[None]:
+    """Feed the bridge's watchdog (``status()`` every quarter of it) while the host does something
+    long with the stage held armed (a fit, closing a recording), as the service does between jobs.
+    A failed feed is raised afterwards (the stage went safe) unless ``raise_errors`` is false."""
+    if bridge is None or getattr(bridge, "phase", None) != "armed":
+        yield
+        return
+    done = threading.Event()
+    errors: list[BaseException] = []
+
+    def feed() -> None:
+        while not done.wait(watchdog_s / 4.0):
+            try:
+                bridge.status()
+            except Exception as exc:  # noqa: BLE001 - reported after the computation
+                errors.append(exc)
+                return
+
+    th = threading.Thread(target=feed, name="piezo-hil keep-alive", daemon=True)
+    th.start()
+    try:
+        yield
+    finally:
+        done.set()
+        th.join()
+    if errors and raise_errors:
+        raise errors[0]
 
 
 def disarm_quietly(bridge: Any, note: Callable[[str], None] = lambda _m: None) -> bool:
@@ -315,7 +385,8 @@ def run_job(registry: JobRegistry, name: str, *, config: Config, bridge: Any | N
     rec: Any = NullRecorder()
     uses_bridge = any(s.needs_bridge for s in specs)
     for i, spec in enumerate(specs):
-        rec = recorder_factory(spec.name, config, bridge) if (recorder_factory and spec.records) else NullRecorder()
+        with keepalive(bridge, config.bridge.watchdog_s, raise_errors=False):   # the held stage between steps
+            rec = recorder_factory(spec.name, config, bridge) if (recorder_factory and spec.records) else NullRecorder()
         ctx = JobContext(spec.name, config, bridge if spec.needs_bridge else None, progress, rec, stop,
                          state, live, dict(args or {}))
         last = i == len(specs) - 1
@@ -349,7 +420,8 @@ def run_job(registry: JobRegistry, name: str, *, config: Config, bridge: Any | N
                               reason=outcome.status)
                 except Exception:  # noqa: BLE001
                     pass
-            summary = _close(rec, lambda m: emit("warning", m, {"job": spec.name}))
+            with keepalive(bridge if outcome.status == "ok" else None, config.bridge.watchdog_s, raise_errors=False):
+                summary = _close(rec, lambda m: emit("warning", m, {"job": spec.name}))
             if summary is not None:
                 outcome.recordings.append(summary)
             progress.finish()

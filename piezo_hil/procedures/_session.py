@@ -68,7 +68,8 @@ class OpenLoopSession:
 
     def __init__(self, bridge: Bridge, *, rate_hz: int = 1000, u_min_v: float = -2.0, u_max_v: float = 10.0,
                  hold_v: float | None = None, rec: Any = None, progress: Progress | None = None,
-                 chunk_s: float = 10.0, keep_armed: bool = False, held_v: float | None = None) -> None:
+                 chunk_s: float = 10.0, keep_armed: bool = False, held_v: float | None = None,
+                 bridge_opts: dict[str, Any] | None = None) -> None:
         self.bridge = bridge
         self.rate_hz = int(rate_hz)
         self.u_min_v = float(u_min_v)
@@ -80,6 +81,7 @@ class OpenLoopSession:
         self.t_next_s = 0.0
         self.last_u_v = self.hold_v
         self.keep_armed = keep_armed
+        self.bridge_opts = dict(bridge_opts or {})      # further BridgeConfig fields (slew, watchdog)
         self.held_v = held_v
         self.reused = False
         self._armed = False
@@ -99,7 +101,7 @@ class OpenLoopSession:
             if getattr(self.bridge, "phase", None) == "armed":
                 self.bridge.disarm()
             self.bridge.configure(BridgeConfig(sample_rate_hz=self.rate_hz, u_min_v=self.u_min_v,
-                                               u_max_v=self.u_max_v, safe_v=self.hold_v))
+                                               u_max_v=self.u_max_v, safe_v=self.hold_v, **self.bridge_opts))
             self.bridge.arm()
         self._armed = True
         self.rec.event("config", "open-loop session", rate_hz=self.rate_hz, u_min_v=self.u_min_v,

@@ -27,7 +27,7 @@ import numpy as np
 
 from piezo_hil.config import Config, servo_rate_hz
 from piezo_hil.errors import DataError
-from piezo_hil.jobs import JobContext
+from piezo_hil.jobs import JobContext, keepalive
 from piezo_hil.models.dahl import DahlParams, load_model, save_model
 
 from ._session import OpenLoopSession, through
@@ -104,11 +104,17 @@ def held_input_v(ctx: JobContext, rate_hz: int) -> float | None:
     return None
 
 
+def bridge_opts(cfg: Config) -> dict[str, Any]:
+    """The BridgeConfig fields the [bridge] section sets (the firmware enforces them)."""
+    return {"slew_v_per_s": cfg.bridge.slew_v_per_s, "watchdog_s": cfg.bridge.watchdog_s}
+
+
 def _session(ctx: JobContext, rate: int, hold_v: float, held: float | None, prefix: str = "") -> OpenLoopSession:
     s = ctx.config.stage
     return OpenLoopSession(ctx.bridge, rate_hz=rate, u_min_v=s.u_min_v, u_max_v=s.u_max_v, hold_v=hold_v,
                            rec=Decimated(ctx.rec, rate), progress=StepProgress(ctx, prefix),
-                           chunk_s=CHUNK_SAMPLES / rate, keep_armed=True, held_v=held)
+                           chunk_s=CHUNK_SAMPLES / rate, keep_armed=True, held_v=held,
+                           bridge_opts=bridge_opts(ctx.config))
 
 
 def _need_bridge(ctx: JobContext) -> Any:
@@ -172,6 +178,7 @@ def identify_job(ctx: JobContext) -> dict[str, Any]:
     if file:
         ctx.progress.phase("fit", total=None)
         loop = _loop_from_file(str(file))
+        fit = fit_outer_loop(loop, method=_fit_method(cfg), order=c.poly_order)
     else:
         _need_bridge(ctx)
         rate = open_loop_rate_hz(cfg)
@@ -187,17 +194,19 @@ def identify_job(ctx: JobContext) -> dict[str, Any]:
             if c.loop_bottom_v != ic.bottom_v:
                 s.play(through([ic.bottom_v], s.last_u_v, c.rate_v_per_s, rate), "back to the hold")
             settle = s.hold(ic.hold_s, "hold") if ic.hold_s > 0 else p
-        loop = outer_loop(np.concatenate([first.t_s, p.t_s]), np.concatenate([first.u_v, p.u_v]),
-                          np.concatenate([first.y_um, p.y_um]),
-                          source=f"{ctx.bridge.info.url} major loop {c.loop_bottom_v:g}..{c.loop_top_v:g} V "
-                                 f"at {c.rate_v_per_s:g} V/s")
-        y_end = float(np.mean(settle.y_um[-max(1, rate // 10):]))
-        if c.loop_bottom_v == ic.bottom_v:
-            _mark(ctx, ic.bottom_v, y_end, rate, "identify")
-        else:
-            ctx.state.invalidate("the major loop did not end at the bottom of the initialisation")
-        ctx.progress.phase("fit", total=None)
-    fit = fit_outer_loop(loop, method=_fit_method(cfg), order=c.poly_order)
+        with keepalive(ctx.bridge, cfg.bridge.watchdog_s):      # the stage stays held while the host works
+            loop = outer_loop(np.concatenate([first.t_s, p.t_s]), np.concatenate([first.u_v, p.u_v]),
+                              np.concatenate([first.y_um, p.y_um]),
+                              source=f"{ctx.bridge.info.url} major loop {c.loop_bottom_v:g}..{c.loop_top_v:g} V "
+                                     f"at {c.rate_v_per_s:g} V/s")
+            y_end = float(np.mean(settle.y_um[-max(1, rate // 10):]))
+            del first, p, settle
+            if c.loop_bottom_v == ic.bottom_v:
+                _mark(ctx, ic.bottom_v, y_end, rate, "identify")
+            else:
+                ctx.state.invalidate("the major loop did not end at the bottom of the initialisation")
+            ctx.progress.phase("fit", total=None)
+            fit = fit_outer_loop(loop, method=_fit_method(cfg), order=c.poly_order)
     ctx.rec.event("fit", fit.summary(), **{k: v for k, v in fit.to_dict().items() if k != "extra"})
     meta = {"fit": fit.to_dict(), "source": loop.source, "range_um": loop.range_um}
     path = Path(c.model_file)
@@ -305,7 +314,8 @@ def track_job(ctx: JobContext) -> dict[str, Any]:
     s = cfg.stage
     res = track(b, ctrl, traj, rate_hz=rate, duration_s=tracking_duration_s(cfg, traj), initialise=init,
                 u_min_v=s.u_min_v, u_max_v=s.u_max_v, anchor=True, anchor_offset_um=cfg.trajectory.offset_um,
-                rec=ctx.rec, start=start, held_v=held, progress=StepProgress(ctx, "lead-in: "), hook=hook)
+                rec=Decimated(ctx.rec, rate), start=start, held_v=held, progress=StepProgress(ctx, "lead-in: "), hook=hook,
+                bridge_opts=bridge_opts(cfg))
     ctx.progress.update(float(n_total[0]))
     theta = getattr(ctrl, "theta", ())
     ctx.state.controller_state = {"type": cfg.controller.type, "theta": list(theta)}

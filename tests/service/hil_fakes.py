@@ -15,7 +15,7 @@ from pathlib import Path
 from typing import Any
 
 from piezo_hil.errors import BridgeConnectionError, DataError, FaultError, LifecycleError
-from piezo_hil.jobs import JobContext, JobRegistry, default_registry
+from piezo_hil.jobs import JobContext, JobRegistry, declared_registry
 
 
 class FakeBridge:
@@ -217,10 +217,10 @@ def fault_job(ctx: JobContext) -> dict[str, Any]:
 
 
 def registry(with_track: bool = True) -> JobRegistry:
-    reg = default_registry()
+    reg = declared_registry()
     reg.register("init", init_job)
     reg.register("identify", identify_job)
     if with_track:
         reg.register("track", track_job, live=True)
-    reg.register("bench", fault_job)
+    reg.register("bench", fault_job, needs_bridge=True)
     return reg
