@@ -34,7 +34,7 @@ from ._session import OpenLoopSession, through
 from .initialise import InitConfig, run_initialisation
 
 OPEN_LOOP_RECORD_HZ = 2_000.0
-CHUNK_SAMPLES = 1 << 16           # per stream() call: stop and progress are checked in between
+CHUNK_SAMPLES = 1 << 13           # per stream() call: stop and progress are checked in between
 
 
 # --- small pieces -----------------------------------------------------------------------------

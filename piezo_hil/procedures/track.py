@@ -61,7 +61,8 @@ class _Shifted(Trajectory):
         return y + self.shift, yd, ydd
 
 
-INIT_CHUNK = 1 << 16     # samples per stream() call of the open-loop lead-in
+INIT_CHUNK = 1 << 13      # samples per stream() call of the open-loop lead-in: short, so that recording
+                         # a chunk never keeps the host silent for a watchdog period
 HOOK_TICKS = 1000        # the tracking loop calls its hook every this many ticks
 
 
