@@ -54,7 +54,7 @@ class BenchOptions:
     seed: int = 1
     url: str = "twin://"
     rows: tuple[str, ...] = ()          # substrings of row names to keep (empty: all)
-    cost_ticks: int = 20_000
+    cost_ticks: int = 10_000
 
 
 @dataclass
@@ -144,8 +144,13 @@ def arc_disp(span_um: float) -> Callable[[DahlParams], ARC]:
     return make
 
 
-def pid(_p: DahlParams) -> PID:
-    return PID(PIDConfig())
+def pid(rate_hz: int) -> Callable[[DahlParams], PID]:
+    """PI with a notch at the stage resonance (5.6 kHz) where the rate can carry it (below Nyquist)."""
+    def make(_p: DahlParams) -> PID:
+        base = PIDConfig()
+        ok = tuple(n for n in base.notches if n.freq_hz < 0.45 * rate_hz)
+        return PID(PIDConfig(kp=base.kp, ki=base.ki, kd=base.kd, d_cutoff_hz=base.d_cutoff_hz, notches=ok))
+    return make
 
 
 def smc_linear(_p: DahlParams) -> SlidingModeFF:
@@ -178,13 +183,13 @@ def all_rows() -> list[Row]:
     rows = [
         Row(T31, "ARC", arc_thesis, sine, 50_000, (50.4, 7.08, 10.3)),
         Row(T31, "ARC + Dahl FF", arc_dahl(2.4), sine, 50_000),
-        Row(T31, "PID + notch (baseline)", pid, sine, 50_000),
+        Row(T31, "PID + notch (baseline)", pid(50_000), sine, 50_000),
         Row(T31, "SMC + Dahl inverse (baseline)", smc_dahl, sine, 50_000),
         Row(T31, "SMC + linear inverse (baseline)", smc_linear, sine, 50_000),
         Row(T452, "ARC + time harmonics 1,3,5", arc_time(100.0), sine, 10_000, (33.6, 4.36, 3.07)),
         Row(T452, "ARC + time harmonics 1..5, twin-tuned", arc_time_tuned(100.0), sine, 10_000, (33.6, 4.36, 3.07)),
         Row(T452, "ARC", arc_thesis, sine, 10_000),
-        Row(T452, "PID + notch (baseline)", pid, sine, 10_000),
+        Row(T452, "PI, no notch above Nyquist (baseline)", pid(10_000), sine, 10_000),
         Row(TRI, "ARC + time harmonics 1,3,5", arc_time(50.0), PseudoTriangle(2.4, 50.0), 10_000,
             (None, None, 7.22)),
         Row(TRI, "ARC", arc_thesis, PseudoTriangle(2.4, 50.0), 10_000),
@@ -241,21 +246,25 @@ def initialised_bridge(opts: BenchOptions, rate_hz: int, start_v: float) -> Any:
 
 
 def controller_cost_us(make: Callable[[DahlParams], Any], params: DahlParams, res: Any, rate_hz: int,
-                       ticks: int) -> float:
-    """Per-tick cost of ``step`` (µs), replayed over the run's own measurements and references."""
-    ctrl = make(params)
+                       ticks: int, repeats: int = 3) -> float:
+    """Per-tick cost of ``step`` (µs), replayed over the run's own measurements and references;
+    the least of ``repeats`` passes (the others carry the machine's noise)."""
     n = min(ticks, res.y_um.size)
     y = res.y_um[:n].tolist()
     yd = res.yd_um[:n]
     ydd = (np.gradient(yd) * rate_hz).tolist()
     yd_l = yd.tolist()
     dt = 1.0 / rate_hz
-    ctrl.reset(y[0], float(res.u0_v))
-    step = ctrl.step
-    t0 = time.perf_counter()
-    for k in range(n):
-        step(y[k], (yd_l[k], ydd[k], 0.0), dt)
-    return (time.perf_counter() - t0) / n * 1e6
+    best = math.inf
+    for _ in range(repeats):
+        ctrl = make(params)
+        ctrl.reset(y[0], float(res.u0_v))
+        step = ctrl.step
+        t0 = time.perf_counter()
+        for k in range(n):
+            step(y[k], (yd_l[k], ydd[k], 0.0), dt)
+        best = min(best, (time.perf_counter() - t0) / n * 1e6)
+    return best
 
 
 def noise_floor_nm(bridge: Any, rate_hz: int, start_v: float, period_s: float = 0.01) -> float:

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from piezo_hil.config import Config
+from piezo_hil.config import Config, thesis_defaults
 from piezo_hil.control.arc import ARC, ARCConfig, ARCFeedforward, DisturbanceFeedforward
 from piezo_hil.control.harmonic import DisplacementHarmonics, TimeHarmonics
 from piezo_hil.control.pid import PID, Notch, PIDConfig
@@ -41,11 +41,43 @@ def build_trajectory(cfg: Config) -> Trajectory:
     raise ConfigError(f"config key 'trajectory.kind': {t.kind!r} is not a trajectory kind")
 
 
-def arc_config(cfg: Config) -> ARCConfig:
+def trajectory_span_um(traj: Trajectory) -> float:
+    """Peak-to-peak span of a trajectory (µm)."""
+    span = getattr(traj, "span_um", None)
+    if span:
+        return float(span)
+    import numpy as np
+    T = traj.period_s or 1.0
+    y, _yd, _ydd = traj.evaluate(np.linspace(0.0, T, 2001))
+    return float(np.ptp(y))
+
+
+def arc_config(cfg: Config, traj: Trajectory | None = None, params: DahlParams | None = None) -> ARCConfig:
+    """The ARC settings of [controller]. Two settings follow the case when left at the thesis's
+    values (as the benchmark does, docs/results.md):
+
+    * Γ: the thesis's is for its 2.4 µm span and the regressor grows with the span, so for a
+      larger span the first three entries are scaled by (2.4/span)²;
+    * arc_dahl's θ bounds: with the hysteresis fed forward the slope the ARC sees is the model's
+      k, so the bounds are derived from ku = (0.7, 1.2)·k the way §3.4.1 derives them.
+    """
     c = cfg.controller
     assert c.k is not None and c.epsilon is not None and c.d_max is not None
-    return ARCConfig(theta0=tuple(c.theta0 or ()), theta_min=tuple(c.theta_min or ()),
-                     theta_max=tuple(c.theta_max or ()), gamma=tuple(c.gamma or ()), k=c.k, eps=c.epsilon,
+    th0, lo, hi, gamma = (tuple(c.theta0 or ()), tuple(c.theta_min or ()), tuple(c.theta_max or ()),
+                          tuple(c.gamma or ()))
+    d = thesis_defaults(c.type, c.harmonics)
+    if c.type == "arc_dahl" and params is not None and list(lo) == d.get("theta_min") \
+            and list(hi) == d.get("theta_max"):
+        from piezo_hil.identification.dynamics import PhysicalRanges, arc_config_from_ranges
+        r = arc_config_from_ranges(PhysicalRanges(ku=(0.7 * params.k, 1.2 * params.k), offset=1.0))
+        lo, hi = r.theta_min, r.theta_max
+        th0 = tuple(min(max(t, a), b) for t, a, b in zip(th0, lo, hi))
+    if traj is not None and list(gamma) == d.get("gamma"):
+        span = trajectory_span_um(traj)
+        if span > 2.4:
+            s = (2.4 / span) ** 2
+            gamma = (gamma[0] * s, gamma[1] * s, gamma[2] * s) + gamma[3:]
+    return ARCConfig(theta0=th0, theta_min=lo, theta_max=hi, gamma=gamma, k=c.k, eps=c.epsilon,
                      d_max=c.d_max, u_min_v=cfg.stage.u_min_v, u_max_v=cfg.stage.u_max_v)
 
 
@@ -67,19 +99,19 @@ def build_controller(cfg: Config, traj: Trajectory, params: DahlParams | None = 
     c = cfg.controller
     s = cfg.stage
     if c.type == "arc":
-        return ARC(arc_config(cfg))
+        return ARC(arc_config(cfg, traj))
     if c.type == "arc_dahl":
         if params is None:
             raise DataError("controller arc_dahl needs the identified hysteresis model: run `piezo-hil identify`")
         model = DahlModel(params)
         model.reset_initialised()        # the state a full-loop initialisation leaves (§2.2.3)
-        return ARCFeedforward(arc_config(cfg), DisturbanceFeedforward.from_dahl(model))
+        return ARCFeedforward(arc_config(cfg, traj, params), DisturbanceFeedforward.from_dahl(model))
     if c.type == "arc_harmonic_time":
-        return ARC(arc_config(cfg), TimeHarmonics(_fundamental_hz(cfg, traj), tuple(c.harmonics or ())))
+        return ARC(arc_config(cfg, traj), TimeHarmonics(_fundamental_hz(cfg, traj), tuple(c.harmonics or ())))
     if c.type == "arc_harmonic_disp":
         span = getattr(traj, "span_um", None) or 2.0 * cfg.trajectory.amplitude_um
         period = c.displacement_period_um or 2.0 * span
-        return ARC(arc_config(cfg), DisplacementHarmonics(period, tuple(c.harmonics or ())))
+        return ARC(arc_config(cfg, traj), DisplacementHarmonics(period, tuple(c.harmonics or ())))
     if c.type == "pid":
         p = c.pid
         notches = (Notch(p.notch_hz, 2.0 * p.notch_zeta * p.notch_hz),) if p.notch_hz > 0 else ()
