@@ -163,6 +163,34 @@ def load_loop_csv(path: str | Path, t_col: str = "t_s", u_col: str = "u_v", y_co
                       source=str(p))
 
 
+def load_loop_mcap(path: str | Path, phases: Sequence[str] = ("loop start", "major loop")) -> OuterLoop:
+    """Read an outer loop from an MCAP recording of this project (a run of `procedures.identify`).
+
+    The samples between the first of the named phase events and the next other
+    phase event are taken; without such events, the whole recording.
+    """
+    from piezo_hil.telemetry.replay import load_run   # the telemetry part reads its own files
+
+    p = Path(path)
+    if not p.exists():
+        raise DataError(f"loop file {p} does not exist")
+    run = load_run(p)
+    for col in ("t_s", "u_v", "y_um"):
+        if col not in run.columns:
+            raise DataError(f"{p}: recording has no column {col!r}")
+    t, u, y = run.columns["t_s"], run.columns["u_v"], run.columns["y_um"]
+    marks = [(float(e.t_s), e.message) for e in run.events if e.kind == "phase"]
+    inside = [i for i, (_, msg) in enumerate(marks) if msg in phases]
+    if inside:
+        t0 = marks[inside[0]][0]
+        later = [tm for tm, msg in marks[inside[-1] + 1:] if msg not in phases]
+        t1 = later[0] if later else math.inf
+        sel = (t >= t0 - 1e-12) & (t < t1 - 1e-12)
+        t, u, y = t[sel], u[sel], y[sel]
+    note = "" if run.finished else f" (incomplete recording: {run.problem})"
+    return outer_loop(t, u, y, source=f"{p}{note}")
+
+
 def synthetic_loop(params: DahlParams, u_top_v: float, n: int = 4000, noise_um: float = 0.0,
                    seed: int = 0, rate_v_per_s: float = 0.1) -> OuterLoop:
     """The outer loop the model itself predicts for a u0 → u_top → u0 triangle, with y noise (µm rms)."""
@@ -187,6 +215,67 @@ def synthetic_loop(params: DahlParams, u_top_v: float, n: int = 4000, noise_um: 
     y = y + np.random.default_rng(seed).normal(0.0, noise_um, y.size) if noise_um > 0 else y
     t = np.concatenate([[0.0], np.cumsum(np.abs(np.diff(u)) / rate_v_per_s)])
     return OuterLoop(t_s=t, u_v=u, y_um=y, i_top=n_half - 1, source="synthetic")
+
+
+def simulate_dahl_plant(params: DahlParams, u_v: ArrayLike, model: DahlModel | None = None) -> Array:
+    """The displacement (µm) of a plant that *is* the Dahl model, driven by the input u (V).
+
+    Solves u_k = u(y_k; memory) sample by sample (safeguarded Newton on the
+    monotone branch function, `DahlModel.peek`), then commits y_k to the memory.
+    For studies and tests: a plant whose identification and compensation can
+    be exact. model carries the memory (default: as after full-loop initialisation).
+    """
+    m = model if model is not None else DahlModel(params)
+    if model is None:
+        m.reset_initialised()
+    p = params
+    inv_k, h1, y0, u0 = 1.0 / p.k, p.h[0], p.y0, p.u0
+    hp = p.h[1:]
+
+    def f_and_slope(y: float, target: float) -> tuple[float, float]:
+        z, dz = m.peek(y)
+        x = y - y0
+        poly = 0.0
+        dpoly = 0.0
+        for i, hi in enumerate(hp, start=2):
+            poly += hi * x ** i
+            dpoly += i * hi * x ** (i - 1)
+        return u0 + x * inv_k + h1 * z + poly - target, inv_k + h1 * dz + dpoly
+
+    u = np.asarray(u_v, dtype=float).ravel()
+    out = np.empty(u.size)
+    y = m.y_um
+    for k, target in enumerate(u.tolist()):
+        f, g = f_and_slope(y, target)
+        if f == 0.0:
+            out[k] = y
+            m.update(y)
+            continue
+        # bracket the root: u(y) is increasing, so step from y in the direction of -f
+        step = -f * p.k
+        lo, hi = (y, y + step) if step > 0 else (y + step, y)
+        while f_and_slope(hi, target)[0] < 0:
+            hi += 2 * abs(step) + 1e-9
+        while f_and_slope(lo, target)[0] > 0:
+            lo -= 2 * abs(step) + 1e-9
+        yk = y + step
+        for _ in range(60):
+            fk, gk = f_and_slope(yk, target)
+            if fk > 0:
+                hi = yk
+            else:
+                lo = yk
+            nxt = yk - fk / gk if gk > 0 else 0.5 * (lo + hi)
+            if not lo < nxt < hi:
+                nxt = 0.5 * (lo + hi)
+            if abs(nxt - yk) < 1e-13 or hi - lo < 1e-13:
+                yk = nxt
+                break
+            yk = nxt
+        m.update(yk)
+        out[k] = yk
+        y = yk
+    return out
 
 
 # --- the report ------------------------------------------------------------------
