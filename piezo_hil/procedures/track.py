@@ -6,8 +6,9 @@
    §3.2.1) played open loop at the tracking rate: → +10 V → -2 V at 0.1 V/s, hold 10 s, then to
    the starting input (0 V: "a loop starting from zero input", §3.4.1) at the same rate and a
    short hold (:class:`StartConfig`);
-2. the trajectory is anchored at the measured starting position, evaluated on the control
-   grid and validated (range, speed) before anything moves;
+2. before anything moves, the trajectory's speed, acceleration and span are checked; after the
+   initialisation it is anchored at the measured starting position and its absolute range
+   checked before servo mode begins;
 3. servo mode at ``rate_hz``: per tick the trajectory filter (eq. 3.24, started at the
    stage's position and at rest) gives the desired state, the controller the input;
 4. metrics (§3.4.3) on the measured and, on the twin, the true position.
@@ -19,6 +20,7 @@ up to the fault is kept: the raised FaultError carries it as ``exc.partial`` (a 
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
 from typing import Any, Protocol
@@ -26,7 +28,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from piezo_hil.control.trajectory_filter import TrajectoryFilter
-from piezo_hil.errors import BridgeError, FaultError
+from piezo_hil.errors import BridgeError, FaultError, TrajectoryError
 from piezo_hil.hal import Bridge, BridgeConfig
 from piezo_hil.metrics import TrackingMetrics, tracking_metrics_pair
 from piezo_hil.telemetry import NullRecorder
@@ -145,14 +147,22 @@ def track(bridge: Bridge, ctrl: Controller, trajectory: Trajectory, rate_hz: int
     if start is None and initialise is not None:
         start = StartConfig()
     start_v = start.start_v if start is not None else (held_v if held_v is not None else 0.0)
-    if start is not None:
-        full_loop_initialise(bridge, initialise, start, rate_hz=rate_hz,
-                             rec=rec, u_min_v=u_min_v, u_max_v=u_max_v, progress=progress, held_v=held_v,
-                             keep_armed=True, bridge_opts=bridge_opts)
     info = bridge.info
     if limits is None:
         lo, hi = info.y_range_um
         limits = TrajectoryLimits(lo, hi - 4 * info.y_lsb_um, v_max_um_s)   # below ADC saturation
+    # refuse what can be refused before anything moves: speed, acceleration, and (anchored) span
+    pre = check_trajectory(trajectory, duration_s, rate_hz,
+                           TrajectoryLimits(-math.inf, math.inf, limits.v_max_um_s, limits.a_max_um_s2)
+                           if anchor else limits)
+    span = float(np.ptp(pre.y_um)) + abs(anchor_offset_um)
+    if anchor and span > limits.y_max_um - limits.y_min_um:
+        raise TrajectoryError(f"{trajectory.name}: refused - it spans {span:.6g} um, more than the stage's "
+                              f"range [{limits.y_min_um:g}, {limits.y_max_um:g}] um")
+    if start is not None:
+        full_loop_initialise(bridge, initialise, start, rate_hz=rate_hz,
+                             rec=rec, u_min_v=u_min_v, u_max_v=u_max_v, progress=progress, held_v=held_v,
+                             keep_armed=True, bridge_opts=bridge_opts)
     cur = getattr(bridge, "config", None)
     if not (bridge.phase == "armed" and cur is not None and int(cur.sample_rate_hz) == int(rate_hz)):
         if bridge.phase == "armed":
@@ -241,7 +251,7 @@ def _result(t: np.ndarray, us: list[float], ys: list[float], yts: list[float] | 
     yda = np.asarray(yds)
     yta = np.asarray(yts) if yts is not None else None
     m: dict[str, TrackingMetrics] = {}
-    if len(ys) >= 2 and (period is None or t[-1] - t[0] >= 2 * period):
+    if len(ys) >= 2 and (period is None or t[-1] - t[0] + 1.5 * (t[1] - t[0]) >= 2 * period):
         m = tracking_metrics_pair(t, ya, yta, yda, period)
     return TrackResult(t, np.asarray(us), ya, yta, yda, np.asarray(yr), np.asarray(thetas, dtype=float),
                        m, y0, u0, complete, faults)

@@ -60,7 +60,10 @@ def test_frequency_response_shows_the_resonance_and_a_flat_low_band() -> None:
     assert np.all(fr.gain_um_per_v > 0)
     # a resonance peak between 5 and 6 kHz, at every offset
     assert np.all((fr.peak_hz() >= 4800) & (fr.peak_hz() <= 5800))
-    # gain falls by less than a third from 20 Hz to 300 Hz (it is not flat on this twin, see the report)
+    # the same response at every offset (fig. 3.4): gains within 10 % of each other
+    g = fr.gain_um_per_v
+    assert np.all(np.abs(g[0] / g[1] - 1.0) < 0.10)
+    # gain falls by less than a third from 20 Hz to 300 Hz (this twin: about 18 %, with 31° of lag)
     dev, _ = fr.flat_below(300.0)
     assert dev < 0.33
 
@@ -96,12 +99,18 @@ def test_a_trajectory_out_of_range_is_refused_before_anything_moves() -> None:
     b = open_bridge("twin://?seed=1")
     with pytest.raises(TrajectoryError, match="above the top of the range"):
         track(b, ARC(ARCConfig.thesis_ch3()), Sine(14.0, 10.0), rate_hz=10_000, periods=2, initialise=None)
-    with pytest.raises(TrajectoryError, match="faster than the limit of 500 um/s"):
-        track(b, ARC(ARCConfig.thesis_ch3()), Sine(2.4, 100.0), rate_hz=10_000, periods=2, initialise=None,
-              v_max_um_s=500.0)
-    # refused before servo mode began: the bridge is back to configured and disarmed
+    assert b.config is not None
+    # refused after anchoring, before servo mode began: the bridge is back to configured and disarmed
     assert b.phase in ("configured", "open")
     b.close()
+    b = open_bridge("twin://?seed=1")
+    with pytest.raises(TrajectoryError, match="faster than the limit of 500 um/s"):
+        track(b, ARC(ARCConfig.thesis_ch3()), Sine(2.4, 100.0), rate_hz=10_000, periods=2, initialise=QUICK_INIT,
+              v_max_um_s=500.0)
+    with pytest.raises(TrajectoryError, match="spans 30 um, more than the stage's range"):
+        track(b, ARC(ARCConfig.thesis_ch3()), Sine(30.0, 1.0), rate_hz=1_000, periods=2, initialise=QUICK_INIT)
+    # these two were refused before the initialisation: the bridge was never even configured
+    assert b.config is None
 
 
 def test_a_fault_during_tracking_keeps_the_record(monkeypatch) -> None:  # type: ignore[no-untyped-def]
@@ -122,3 +131,29 @@ def test_a_fault_during_tracking_keeps_the_record(monkeypatch) -> None:  # type:
     assert not part.complete and len(part.y_um) == 400 and "WATCHDOG" in part.faults[0]
     assert b.phase != "servo"
     b.close()
+
+
+def test_tracking_publishes_every_tick_to_a_recorder(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    import functools
+
+    from piezo_hil.telemetry.mcap_sink import McapSink
+    from piezo_hil.telemetry.publisher import Publisher
+
+    ctrl = ARC(ARCConfig.thesis_ch3())
+    b = open_bridge("twin://?seed=1")
+    with Publisher([functools.partial(McapSink, str(tmp_path))]) as pub:
+        rec = pub.begin_run("track", config={"controller": "arc"}, bridge_info=b.info.as_dict(),
+                            term_names=ctrl.term_names, theta_names=ctrl.theta_names, sample_rate_hz=10_000)
+        res = track(b, ctrl, Sine(2.4, 100.0), rate_hz=10_000, periods=3, initialise=QUICK_INIT, rec=rec)
+        summary = rec.close()
+    b.close()
+    from dataclasses import replace
+
+    from piezo_hil.procedures._session import through
+    from piezo_hil.procedures.initialise import initialisation_waveform
+    c = replace(QUICK_INIT, sample_rate_hz=10_000)      # from 0 V, then back up to the start (0 V), 1 s there
+    n_init = (initialisation_waveform(c, start_v=0.0).size + through([0.0], c.bottom_v, c.rate_v_per_s, 10_000).size
+              + 10_000)
+    assert summary.lost == 0 and not summary.sink_errors
+    assert summary.samples == n_init + res.y_um.size
+    assert summary.events >= 3 and summary.path is not None
