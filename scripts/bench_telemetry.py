@@ -5,8 +5,9 @@
    parameter estimates, about 10-20 µs of Python) run with recording off, with the
    NullRecorder, with the MCAP sink, the Rerun sink (saving an .rrd) and both. Repetitions
    are interleaved (off, mcap, rerun, both, off, ...) so that machine load hits all alike.
-2. Sustained rate: the same loop paced at 50 kHz wall clock for a few seconds, both sinks on,
-   15 fields per sample: samples produced, lost, and the late-tick fraction.
+2. Sustained rate: the loop (lightest tick) paced at 50 kHz wall clock for a few seconds, both
+   sinks on, 15 fields per sample: samples produced, lost, and the late-tick fraction; and an
+   end-to-end rate: samples recorded as fast as possible, timed until every sink wrote them.
 3. Sink capacity: how many samples/s each sink's worker can write (blocks fed directly).
 
 Usage: PYTHONPATH=. python scripts/bench_telemetry.py [--ticks 100000] [--reps 3] [--paced-s 5]
@@ -125,12 +126,12 @@ def _proc_cpu(pid: int) -> float:
 
 
 def calibrate(target_us: float) -> int:
-    for inner in range(1, 40):
-        loop = Loop(inner)
-        dt, _ = run_loop(loop, 5000, None)
-        if dt / 5000 * 1e6 >= target_us:
+    """Controller passes for a bare tick of ``target_us`` of CPU time (wall time varies with load)."""
+    for inner in range(1, 60):
+        run_loop(Loop(inner), 10_000, None)
+        if _CPU[0] / 10_000 * 1e6 >= target_us:
             return inner
-    return 40
+    return 60
 
 
 def make_publisher(kind: str, tmp: Path) -> Any:
@@ -285,10 +286,12 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as d:
         tmp = Path(d)
         loop_us = run_loop(Loop(inner), 20_000, None)[0] / 20_000 * 1e6
-        print(f"bench_telemetry: tick = {inner} controller passes, {loop_us:.1f} µs bare (target {a.tick_us} µs);"
+        cpu_us = _CPU[0] / 20_000 * 1e6
+        print(f"bench_telemetry: tick = {inner} controller passes, {cpu_us:.1f} µs CPU, {loop_us:.1f} µs wall bare"
+              f" (target {a.tick_us} µs CPU);"
               f" {os.cpu_count()} cores, load {os.getloadavg()[0]:.2f}")
         overhead(a.ticks, a.reps, inner, tmp)
-        sustained(a.paced_s, inner, tmp)
+        sustained(a.paced_s, 1, tmp)  # the lightest tick, so that the loop itself can keep 50 kHz
         end_to_end(tmp)
         capacity(tmp)
 
