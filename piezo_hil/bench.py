@@ -177,6 +177,8 @@ TABLE_3_3 = {  # profile: (Bashash & Jalili max % / MSE, thesis ARC + Dahl FF ma
     "e": ("2.32 / 0.07", "4.2 / 1.8e-5"), "f": ("1.83 / 0.03", "3.0 / 7.0e-5"),
 }
 
+TABLE_3_3_PERIODS = {"a": 4, "b": 2, "c": 10, "d": 5, "e": 20, "f": 10}   # 0.2-2 s of each profile
+
 
 def all_rows() -> list[Row]:
     sine = Sine(2.4, 100.0)
@@ -205,9 +207,8 @@ def all_rows() -> list[Row]:
     for prof, (bj, th) in TABLE_3_3.items():
         traj = table_3_2(prof)
         span = 6.0 if prof in "ace" else 8.0
-        case = f"Table 3.3 ({prof}) {traj.name.split('(')[0].strip()}, 50 kHz"
         case = f"Table 3.3 profile ({prof}), 50 kHz"
-        per = max(4.0, math.ceil(2.0 / (traj.period_s or 1.0)))
+        per = TABLE_3_3_PERIODS[prof]
         rows.append(Row(case, "ARC + Dahl FF", arc_dahl(span), traj, 50_000, start_v=-2.0, anchor_offset_um=1.5,
                         table33=(bj, th), periods=per))
         rows.append(Row(case, "SMC + Dahl inverse (baseline)", smc_dahl, traj, 50_000, start_v=-2.0,

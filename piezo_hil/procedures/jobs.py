@@ -146,23 +146,12 @@ def _fit_method(cfg: Config) -> str:
 
 
 def _loop_from_file(path: str) -> Any:
-    from piezo_hil.identification.hysteresis import load_loop_csv, outer_loop
+    """A recorded outer loop: CSV (t_s, u_v, y_um) or an MCAP recorded by `identify`."""
+    from piezo_hil.identification.hysteresis import load_loop_csv, load_loop_mcap
     p = Path(path)
     if not p.exists():
-        raise DataError(f"identify --file: {p} does not exist")
-    if p.suffix.lower() != ".mcap":
-        return load_loop_csv(p)
-    from piezo_hil.telemetry.replay import load_run
-    run = load_run(p)
-    t = run.columns["t_s"]
-    marks = sorted((e.t_s, e.message) for e in run.events if e.kind == "phase")
-    a = next((i for i, (_t, m) in enumerate(marks) if m == "major loop"), None)
-    if a is None:
-        raise DataError(f"identify --file: {p.name} has no 'major loop' phase (record one with `piezo-hil identify`)")
-    t0 = marks[a][0]
-    t1 = marks[a + 1][0] if a + 1 < len(marks) else math.inf
-    sel = (t >= t0 - 1e-9) & (t < t1)
-    return outer_loop(t[sel], run.columns["u_v"][sel], run.columns["y_um"][sel], source=f"{p.name} major loop")
+        raise DataError(f"identify --from: {p} does not exist")
+    return load_loop_mcap(p) if p.suffix.lower() == ".mcap" else load_loop_csv(p)
 
 
 def identify_job(ctx: JobContext) -> dict[str, Any]:
