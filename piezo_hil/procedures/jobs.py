@@ -309,7 +309,8 @@ def track_job(ctx: JobContext) -> dict[str, Any]:
     theta = getattr(ctrl, "theta", ())
     ctx.state.controller_state = {"type": cfg.controller.type, "theta": list(theta)}
     out: dict[str, Any] = {"controller": cfg.controller.type, "trajectory": traj.name, "rate_hz": rate,
-                           "ticks": int(res.u_v.size), "y0_um": res.y0_um}
+                           "ticks": int(res.u_v.size), "y0_um": res.y0_um,
+                           "initialised_first": init is not None}
     for which, m in res.metrics.items():
         for k, v in m.as_dict().items():
             out[f"{which}_{k}"] = v
