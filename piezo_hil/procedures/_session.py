@@ -85,7 +85,7 @@ class OpenLoopSession:
     def __init__(self, bridge: Bridge, *, rate_hz: int = 1000, u_min_v: float = -2.0, u_max_v: float = 10.0,
                  hold_v: float | None = None, rec: Any = None, progress: Progress | None = None,
                  chunk_s: float = 10.0, keep_armed: bool = False, held_v: float | None = None,
-                 bridge_opts: dict[str, Any] | None = None) -> None:
+                 bridge_opts: dict[str, Any] | None = None, safe_v: float | None = None) -> None:
         self.bridge = bridge
         self.rate_hz = int(rate_hz)
         self.u_min_v = float(u_min_v)
@@ -95,7 +95,10 @@ class OpenLoopSession:
         self.progress = progress
         self.chunk = max(1, int(chunk_s * self.rate_hz))
         self.t_next_s = 0.0
-        self.last_u_v = self.hold_v
+        # the output the bridge ramps to when disarmed or faulted; by default the hold, so that a
+        # disarm at the end leaves the stage where it is
+        self.safe_v = self.hold_v if safe_v is None else float(safe_v)
+        self.last_u_v = self.safe_v        # a bridge just configured and armed outputs its safe value
         self.keep_armed = keep_armed
         self.bridge_opts = dict(bridge_opts or {})      # further BridgeConfig fields (slew, watchdog)
         self.held_v = held_v
@@ -117,11 +120,11 @@ class OpenLoopSession:
             if getattr(self.bridge, "phase", None) == "armed":
                 self.bridge.disarm()
             self.bridge.configure(BridgeConfig(sample_rate_hz=self.rate_hz, u_min_v=self.u_min_v,
-                                               u_max_v=self.u_max_v, safe_v=self.hold_v, **self.bridge_opts))
+                                               u_max_v=self.u_max_v, safe_v=self.safe_v, **self.bridge_opts))
             self.bridge.arm()
         self._armed = True
         self.rec.event("config", "open-loop session", rate_hz=self.rate_hz, u_min_v=self.u_min_v,
-                       u_max_v=self.u_max_v, hold_v=self.hold_v, reused_armed_bridge=self.reused)
+                       u_max_v=self.u_max_v, hold_v=self.hold_v, safe_v=self.safe_v, reused_armed_bridge=self.reused)
         return self
 
     def __exit__(self, exc_type: object, *exc: object) -> None:

@@ -114,7 +114,7 @@ def _session(ctx: JobContext, rate: int, hold_v: float, held: float | None, pref
     return OpenLoopSession(ctx.bridge, rate_hz=rate, u_min_v=s.u_min_v, u_max_v=s.u_max_v, hold_v=hold_v,
                            rec=Decimated(ctx.rec, rate), progress=StepProgress(ctx, prefix),
                            chunk_s=CHUNK_SAMPLES / rate, keep_armed=True, held_v=held,
-                           bridge_opts=bridge_opts(ctx.config))
+                           bridge_opts=bridge_opts(ctx.config), safe_v=s.safe_v)
 
 
 def _need_bridge(ctx: JobContext) -> Any:
@@ -304,7 +304,7 @@ def track_job(ctx: JobContext) -> dict[str, Any]:
     res = track(b, ctrl, traj, rate_hz=rate, duration_s=tracking_duration_s(cfg, traj), initialise=init,
                 u_min_v=s.u_min_v, u_max_v=s.u_max_v, anchor=True, anchor_offset_um=cfg.trajectory.offset_um,
                 rec=Decimated(ctx.rec, rate), start=start, held_v=held, progress=StepProgress(ctx, "lead-in: "), hook=hook,
-                bridge_opts=bridge_opts(cfg))
+                bridge_opts=bridge_opts(cfg), safe_v=s.safe_v)
     ctx.progress.update(float(n_total[0]))
     theta = getattr(ctrl, "theta", ())
     ctx.state.controller_state = {"type": cfg.controller.type, "theta": list(theta)}

@@ -98,7 +98,8 @@ class TrackResult:
 def full_loop_initialise(bridge: Bridge, init: InitConfig | None = InitConfig(), start: StartConfig = StartConfig(),
                          *, rate_hz: int, rec: Any = None, u_min_v: float = -2.0, u_max_v: float = 10.0,
                          progress: Progress | None = None, held_v: float | None = None,
-                         keep_armed: bool = False, bridge_opts: dict[str, Any] | None = None) -> float:
+                         keep_armed: bool = False, bridge_opts: dict[str, Any] | None = None,
+                         safe_v: float | None = None) -> float:
     """The full-loop initialisation of ``piezo_hil.procedures.initialise`` (skipped with
     ``init=None``: the stage is already initialised and held), then the way to the start input
     and its hold, all open loop at ``rate_hz``. Returns the measured position at the end (µm).
@@ -113,7 +114,7 @@ def full_loop_initialise(bridge: Bridge, init: InitConfig | None = InitConfig(),
     ramp_rate = start.rate_v_per_s if init is None else init.rate_v_per_s
     with OpenLoopSession(bridge, rate_hz=rate_hz, u_min_v=u_min_v, u_max_v=u_max_v, hold_v=start.start_v,
                          rec=rec, progress=progress, chunk_s=INIT_CHUNK / rate_hz, keep_armed=keep_armed,
-                         held_v=held_v, bridge_opts=bridge_opts) as s:
+                         held_v=held_v, bridge_opts=bridge_opts, safe_v=safe_v) as s:
         if init is not None:
             run_initialisation(s, init)
         if s.last_u_v != start.start_v:
@@ -129,7 +130,7 @@ def track(bridge: Bridge, ctrl: Controller, trajectory: Trajectory, rate_hz: int
           anchor: bool = True, anchor_offset_um: float = 0.0, rec: Any = None,
           start: StartConfig | None = None, held_v: float | None = None,
           progress: Progress | None = None, hook: TickHook | None = None,
-          bridge_opts: dict[str, Any] | None = None) -> TrackResult:
+          bridge_opts: dict[str, Any] | None = None, safe_v: float | None = None) -> TrackResult:
     """Track ``trajectory`` in servo mode. With ``anchor`` it is taken relative to the measured
     start position plus ``anchor_offset_um`` (the trajectory filter bridges the offset); a
     margin above a start at the bottom of the range keeps the return leg within the input range.
@@ -138,7 +139,9 @@ def track(bridge: Bridge, ctrl: Controller, trajectory: Trajectory, rate_hz: int
     to the start input. ``initialise=None`` skips the initialisation (the stage is already
     initialised, held at ``held_v``); without a lead-in either, a bridge held armed at
     ``rate_hz`` goes straight into servo mode. ``progress(phase, fraction)`` sees the lead-in; ``hook`` is
-    called every HOOK_TICKS ticks of tracking and may raise to stop it."""
+    called every HOOK_TICKS ticks of tracking and may raise to stop it. ``safe_v`` is the output
+    the bridge ramps to when disarmed or faulted (default: the start input, so that the end of a
+    run leaves the stage where it started)."""
     rec = rec or NullRecorder()
     if duration_s is None:
         if trajectory.period_s is None:
@@ -162,13 +165,13 @@ def track(bridge: Bridge, ctrl: Controller, trajectory: Trajectory, rate_hz: int
     if start is not None:
         full_loop_initialise(bridge, initialise, start, rate_hz=rate_hz,
                              rec=rec, u_min_v=u_min_v, u_max_v=u_max_v, progress=progress, held_v=held_v,
-                             keep_armed=True, bridge_opts=bridge_opts)
+                             keep_armed=True, bridge_opts=bridge_opts, safe_v=safe_v)
     cur = getattr(bridge, "config", None)
     if not (bridge.phase == "armed" and cur is not None and int(cur.sample_rate_hz) == int(rate_hz)):
         if bridge.phase == "armed":
             bridge.disarm()
-        bridge.configure(BridgeConfig(sample_rate_hz=rate_hz, u_min_v=u_min_v, u_max_v=u_max_v, safe_v=start_v,
-                                      **(bridge_opts or {})))
+        bridge.configure(BridgeConfig(sample_rate_hz=rate_hz, u_min_v=u_min_v, u_max_v=u_max_v,
+                                      safe_v=start_v if safe_v is None else safe_v, **(bridge_opts or {})))
         bridge.arm()
     try:
         first = bridge.servo_begin()
