@@ -80,3 +80,28 @@ def test_a_stop_mid_run_disarms_and_keeps_a_valid_recording(running: tuple[Servi
     run = load_run(next((tmp_path / "runs").glob("*_init_*.mcap")), strict=True)
     assert run.finished and run.n > 0
     assert any(e.kind == "disarmed" for e in run.events)
+
+
+def test_a_live_gain_change_reaches_the_running_arc(running: tuple[ServiceRunner, list[Any]],
+                                                    tmp_path: Path) -> None:
+    from piezo_hil.service.client import ServiceClient
+    from piezo_hil.telemetry.replay import load_run
+    runner, _bridges = running
+    c = ServiceClient(runner.url, runner.token_path.read_text().strip(), client_name="tuner")
+    with c.leased():
+        job = c.start("track", {"init.rate_v_per_s": 20, "init.hold_s": 0.2, "trajectory.periods": 200}, {})
+        deadline = time.monotonic() + 60
+        since = 0
+        tracking = False
+        while time.monotonic() < deadline and not tracking:
+            events, since = c.events(since, timeout_s=1.0)
+            tracking = any(e.get("kind") == "progress" and "tracking" in str(e.get("message")) for e in events)
+        assert tracking
+        assert c.live({"controller.k": 9000})["applied"] == {"controller.k": 9000}
+        while time.monotonic() < deadline and runner.service.status().get("job"):
+            time.sleep(0.05)
+    assert (runner.service.last_outcome or {}).get("status") == "ok", runner.service.last_outcome
+    assert job["job"] == "track"
+    run = load_run(next((tmp_path / "runs").glob("*_track_*.mcap")), strict=True)
+    applied = [e for e in run.events if e.message == "live gain change applied"]
+    assert applied and applied[0].fields.get("k") == 9000
