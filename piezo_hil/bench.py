@@ -407,5 +407,15 @@ def markdown(run: BenchRun) -> str:
         p = run.model
         lines += ["", f"Identified Dahl model of the twin: k = {p.k:.4g} µm/V, σ = {p.sigma:.4g} 1/µm, "
                       f"h = {', '.join(f'{h:.3g}' for h in p.h)}."]
-    lines += ["", f"Whole run: {run.wall_s:.0f} s wall."]
+    lines += ["", f"Whole run: {run.wall_s:.0f} s wall.", "", "Notes:", "",
+              "- The true-position errors are larger than the measured ones because every controller tracks "
+              "the *measured* position, which lags the true one by the sensor and sampling delay (about "
+              "1e-4 s, §3.2.2): on a 2.4 µm, 100 Hz sine that alone is 2π·100 Hz·1.2 µm·1e-4 s ≈ 75 nm. "
+              "The thesis could only report the measured figures.",
+              "- The 'twin-tuned' harmonic row adds the even harmonics (the twin's loop is asymmetric, so "
+              "200 Hz dominates the residual) and adapts more slowly; the thesis's settings are in the row "
+              "above it.",
+              "- PID at 10 kHz has no notch: the 5.6 kHz resonance is above the Nyquist frequency.",
+              "- Table 3.3's MSE figures are as the thesis prints them (µm²): Bashash & Jalili's are about "
+              "three orders of magnitude above the thesis's own, although their max errors are alike."]
     return "\n".join(lines) + "\n"

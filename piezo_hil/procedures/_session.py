@@ -6,10 +6,11 @@ a continuous time axis across the waveforms it plays. The bridge's safe output
 is set to the session's hold voltage: configure and disarm ramp the output to
 it, so a session that ends where it holds leaves the hysteresis state alone.
 
-A bridge handed over already armed at the session's rate (the service and ``run``
-keep the stage held between jobs, docs/service.md) is used as it is: it is not
-configured again, and the session starts from ``held_v``, the input it holds.
-With ``keep_armed`` the session leaves the bridge armed, holding its last input.
+A bridge handed over holding the stage at the session's rate — armed, or disarmed with
+its safe output at ``held_v``, the input the stage holds (the service and ``run`` keep the
+stage held between jobs, docs/service.md) — is not configured again: the session starts
+from ``held_v``. With ``keep_armed`` the session leaves the bridge armed, holding its last
+input; otherwise disarmed, which with the safe output at the hold does not move the stage.
 """
 
 from __future__ import annotations
@@ -105,17 +106,29 @@ class OpenLoopSession:
         self.reused = False
         self._armed = False
 
-    def _can_reuse(self) -> bool:
+    def _reuse(self) -> str | None:
+        """How a bridge handed over holding the stage can be used without configuring it again:
+        "armed" (held armed at this rate) or "configured" (disarmed at this rate, its safe output
+        the input the stage holds: arming again does not move it)."""
         cfg = getattr(self.bridge, "config", None)
-        return (getattr(self.bridge, "phase", None) == "armed" and cfg is not None
-                and int(cfg.sample_rate_hz) == self.rate_hz
-                and cfg.u_min_v <= self.u_min_v + 1e-9 and cfg.u_max_v >= self.u_max_v - 1e-9)
+        phase = getattr(self.bridge, "phase", None)
+        if cfg is None or int(cfg.sample_rate_hz) != self.rate_hz or not (
+                cfg.u_min_v <= self.u_min_v + 1e-9 and cfg.u_max_v >= self.u_max_v - 1e-9):
+            return None
+        if phase == "armed":
+            return "armed"
+        if phase == "configured" and self.held_v is not None and abs(cfg.safe_v - self.held_v) < 1e-9:
+            return "configured"
+        return None
 
     def __enter__(self) -> OpenLoopSession:
-        if self._can_reuse():
-            self.reused = True          # held between jobs: configuring again would move the stage
+        how = self._reuse()
+        if how is not None:
+            self.reused = True          # the stage is held: configuring again could move it
             if self.held_v is not None:
                 self.last_u_v = float(self.held_v)
+            if how == "configured":
+                self.bridge.arm()
         else:
             if getattr(self.bridge, "phase", None) == "armed":
                 self.bridge.disarm()
@@ -124,7 +137,8 @@ class OpenLoopSession:
             self.bridge.arm()
         self._armed = True
         self.rec.event("config", "open-loop session", rate_hz=self.rate_hz, u_min_v=self.u_min_v,
-                       u_max_v=self.u_max_v, hold_v=self.hold_v, safe_v=self.safe_v, reused_armed_bridge=self.reused)
+                       u_max_v=self.u_max_v, hold_v=self.hold_v, safe_v=self.safe_v,
+                       reused_held_bridge=how or "no")
         return self
 
     def __exit__(self, exc_type: object, *exc: object) -> None:

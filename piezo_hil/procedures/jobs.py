@@ -7,8 +7,13 @@ procedures of this package, reports progress, honours a stop at every chunk or e
 * the open-loop steps (init, identify) run at ``rates.stream_hz`` — by default the servo
   rate, so that the initialised state carries into tracking (the emulated bridge starts a fresh
   twin when the sample rate changes; a bench does not care);
-* a job that ends well leaves the bridge armed, holding its last input; the next job (inside
-  ``run`` or in the service) finds it armed at its rate and does not configure it again;
+* while a job drives the stage, the bridge's safe output is the input the stage is held at
+  (``init.bottom_v`` after the initialisation, ``trajectory.start_v`` for tracking), so that a
+  disarm — at the end of a step, on a stop or a fault — does not disturb the hysteresis state;
+  ``stage.safe_v`` is what the bridge holds before the first job;
+* a job that ends well leaves the bridge disarmed at that hold, its state known; the next job
+  (inside ``run`` or in the service) finds it at its rate and arms it again without configuring
+  it (a bridge handed over armed is used as it is);
 * ``ctx.state`` says whether the stage is initialised and holds the identified model; the model
   is also saved to ``identify.model_file`` and later runs load it from there.
 
@@ -94,13 +99,18 @@ class StepProgress:
 
 
 def held_input_v(ctx: JobContext, rate_hz: int) -> float | None:
-    """The input the bridge holds between jobs, if it is armed at ``rate_hz`` and the stage known."""
+    """The input the stage is held at between jobs, if it is initialised and the bridge holds it at
+    ``rate_hz``: armed, or disarmed with that input as its safe output."""
     b = ctx.bridge
     mem = ctx.state.hysteresis_memory or {}
     cfg = getattr(b, "config", None)
-    if (b is not None and getattr(b, "phase", None) == "armed" and cfg is not None
-            and int(cfg.sample_rate_hz) == rate_hz and ctx.state.initialised and "u_v" in mem):
-        return float(mem["u_v"])
+    if b is None or cfg is None or not ctx.state.initialised or "u_v" not in mem \
+            or int(cfg.sample_rate_hz) != rate_hz:
+        return None
+    phase = getattr(b, "phase", None)
+    u = float(mem["u_v"])
+    if phase == "armed" or (phase == "configured" and abs(cfg.safe_v - u) < 1e-9):
+        return u
     return None
 
 
@@ -113,8 +123,7 @@ def _session(ctx: JobContext, rate: int, hold_v: float, held: float | None, pref
     s = ctx.config.stage
     return OpenLoopSession(ctx.bridge, rate_hz=rate, u_min_v=s.u_min_v, u_max_v=s.u_max_v, hold_v=hold_v,
                            rec=Decimated(ctx.rec, rate), progress=StepProgress(ctx, prefix),
-                           chunk_s=CHUNK_SAMPLES / rate, keep_armed=True, held_v=held,
-                           bridge_opts=bridge_opts(ctx.config), safe_v=s.safe_v)
+                           chunk_s=CHUNK_SAMPLES / rate, held_v=held, bridge_opts=bridge_opts(ctx.config))
 
 
 def _need_bridge(ctx: JobContext) -> Any:
@@ -304,7 +313,7 @@ def track_job(ctx: JobContext) -> dict[str, Any]:
     res = track(b, ctrl, traj, rate_hz=rate, duration_s=tracking_duration_s(cfg, traj), initialise=init,
                 u_min_v=s.u_min_v, u_max_v=s.u_max_v, anchor=True, anchor_offset_um=cfg.trajectory.offset_um,
                 rec=Decimated(ctx.rec, rate), start=start, held_v=held, progress=StepProgress(ctx, "lead-in: "), hook=hook,
-                bridge_opts=bridge_opts(cfg), safe_v=s.safe_v)
+                bridge_opts=bridge_opts(cfg))
     ctx.progress.update(float(n_total[0]))
     theta = getattr(ctrl, "theta", ())
     ctx.state.controller_state = {"type": cfg.controller.type, "theta": list(theta)}

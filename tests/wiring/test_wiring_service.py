@@ -1,6 +1,7 @@
 """The real jobs behind the service, on the twin: the service keeps the stage held between jobs.
 
-`init` leaves the bridge armed at the bottom of the range; a later `track` through the service
+`init` leaves the bridge holding the bottom of the range (disarmed, its safe output there); a
+later `track` through the service
 finds it held and initialised, so it does not initialise again; a stop mid-run leaves the
 bridge disarmed and the recording valid.
 """
@@ -47,8 +48,8 @@ def test_track_after_init_reuses_the_held_stage(running: tuple[ServiceRunner, li
     runner, bridges = running
     assert main(_cli(runner, "init", *FAST)) == 0
     capsys.readouterr()
-    time.sleep(1.5)                                   # idle longer than the watchdog: the service feeds it
-    assert bridges[0].phase == "armed"
+    time.sleep(1.5)                                   # idle longer than the watchdog: no harm while disarmed
+    assert bridges[0].phase == "configured" and bridges[0].config.safe_v == -2.0   # held at the bottom
     assert runner.service.stage.initialised
     assert main(_cli(runner, "track", *FAST, "--periods", "3")) == 0
     out = capsys.readouterr().out
@@ -76,7 +77,7 @@ def test_a_stop_mid_run_disarms_and_keeps_a_valid_recording(running: tuple[Servi
     assert job["job"] == "init"
     last = runner.service.last_outcome or {}
     assert last.get("status") == "stopped"
-    assert bridges[0].phase != "armed" and not runner.service.stage.initialised
+    assert bridges[0].phase not in ("armed", "servo") and not runner.service.stage.initialised
     run = load_run(next((tmp_path / "runs").glob("*_init_*.mcap")), strict=True)
     assert run.finished and run.n > 0
     assert any(e.kind == "disarmed" for e in run.events)
