@@ -225,8 +225,8 @@ def identify_model(opts: BenchOptions, rate_hz: int = 1000) -> DahlParams:
     b = open_bridge(f"{opts.url}?seed={opts.seed}")
     try:
         full_loop_initialise(b, InitConfig(rate_v_per_s=opts.init_rate_v_per_s, hold_s=opts.hold_s),
-                             StartConfig(start_v=-2.0, hold_s=0.0), rate_hz=rate_hz)
-        b.configure(BridgeConfig(sample_rate_hz=rate_hz, safe_v=-2.0))
+                             StartConfig(start_v=-2.0, hold_s=0.0), rate_hz=rate_hz, bridge_opts=BENCH_BRIDGE)
+        b.configure(BridgeConfig(sample_rate_hz=rate_hz, safe_v=-2.0, **BENCH_BRIDGE))
         b.arm()
         n = int(round(9.0 / 0.1 * rate_hz))
         u = np.concatenate([np.linspace(-2.0, 7.0, n + 1), np.linspace(7.0, -2.0, n + 1)[1:]])
@@ -237,12 +237,17 @@ def identify_model(opts: BenchOptions, rate_hz: int = 1000) -> DahlParams:
     return fit_outer_loop(outer_loop(np.arange(u.size) / rate_hz, u, y, "twin major loop")).params
 
 
+# The twin runs in this process in lockstep: its watchdog only guards against a stalled host, and
+# a busy shared machine can stall this one for a second. A bench keeps the configured one.
+BENCH_BRIDGE = {"watchdog_s": 10.0}
+
+
 def initialised_bridge(opts: BenchOptions, rate_hz: int, start_v: float) -> Any:
     """A fresh twin after the full-loop initialisation at ``rate_hz``, held (disarmed, safe output =
     the start input, so nothing moves) at ``start_v``."""
     b = open_bridge(f"{opts.url}?seed={opts.seed}")
     full_loop_initialise(b, InitConfig(rate_v_per_s=opts.init_rate_v_per_s, hold_s=opts.hold_s),
-                         StartConfig(start_v=start_v, hold_s=1.0), rate_hz=rate_hz)
+                         StartConfig(start_v=start_v, hold_s=1.0), rate_hz=rate_hz, bridge_opts=BENCH_BRIDGE)
     return b
 
 
@@ -270,7 +275,7 @@ def controller_cost_us(make: Callable[[DahlParams], Any], params: DahlParams, re
 
 def noise_floor_nm(bridge: Any, rate_hz: int, start_v: float, period_s: float = 0.01) -> float:
     b = copy.deepcopy(bridge)
-    b.configure(BridgeConfig(sample_rate_hz=rate_hz, safe_v=start_v))
+    b.configure(BridgeConfig(sample_rate_hz=rate_hz, safe_v=start_v, **BENCH_BRIDGE))
     b.arm()
     y = b.stream(np.full(int(2.0 * rate_hz), start_v)).y_um[int(0.5 * rate_hz):]
     b.disarm()
@@ -318,7 +323,8 @@ def run_bench(opts: BenchOptions = BenchOptions(), rows: list[Row] | None = None
             b = copy.deepcopy(held[key])
             try:
                 res = track(b, r.make(params), r.traj, rate_hz=r.rate_hz, periods=r.periods or opts.periods,
-                            initialise=None, start=None, held_v=r.start_v, anchor_offset_um=r.anchor_offset_um)
+                            initialise=None, start=None, held_v=r.start_v, anchor_offset_um=r.anchor_offset_um,
+                            bridge_opts=BENCH_BRIDGE)
             finally:
                 b.close()
             rr.measured, rr.true = res.metrics.get("measured"), res.metrics.get("true")
