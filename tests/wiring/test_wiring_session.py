@@ -168,3 +168,12 @@ def test_twin_serve_answers_a_bridge_and_stops_on_sigterm(tmp_path: Path) -> Non
         p.send_signal(signal.SIGTERM)
         rc = p.wait(timeout=20)
     assert rc == 143                                    # terminated, as the exit codes say
+
+
+def test_track_streams_to_rerun_and_mcap(session: Path, monkeypatch: pytest.MonkeyPatch,
+                                         capsys: pytest.CaptureFixture[str]) -> None:
+    monkeypatch.chdir(session)
+    rc = main(["track", *FAST, "--periods", "3", "--rerun", "save:live.rrd", "--mcap-dir", "live"])
+    assert rc == 0, capsys.readouterr().err
+    assert (session / "live.rrd").stat().st_size > 1000
+    assert len(list((session / "live").glob("*_track_*.mcap"))) == 1
