@@ -414,10 +414,11 @@ def markdown(run: BenchRun) -> str:
         lines += ["", f"Identified Dahl model of the twin: k = {p.k:.4g} µm/V, σ = {p.sigma:.4g} 1/µm, "
                       f"h = {', '.join(f'{h:.3g}' for h in p.h)}."]
     lines += ["", f"Whole run: {run.wall_s:.0f} s wall.", "", "Notes:", "",
-              "- The true-position errors are larger than the measured ones because every controller tracks "
-              "the *measured* position, which lags the true one by the sensor and sampling delay (about "
-              "1e-4 s, §3.2.2): on a 2.4 µm, 100 Hz sine that alone is 2π·100 Hz·1.2 µm·1e-4 s ≈ 75 nm. "
-              "The thesis could only report the measured figures.",
+              "- The measured position lags the true one by the sensor and sampling delay (about 1e-4 s, "
+              "§3.2.2). A controller that tracks the measured position closely (the ARC rows) leaves the "
+              "true position that much ahead: on a 2.4 µm, 100 Hz sine, 2π·100 Hz·1.2 µm·1e-4 s ≈ 75 nm. "
+              "One that lags (PID) is partly made up for by it. The thesis could only report the "
+              "measured figures.",
               "- The 'twin-tuned' harmonic row adds the even harmonics (the twin's loop is asymmetric, so "
               "200 Hz dominates the residual) and adapts more slowly; the thesis's settings are in the row "
               "above it.",
