@@ -84,7 +84,8 @@ class RatesConfig:
     servo_hz: float = _f(0.0, "closed-loop rate (Hz); 0: by controller type (50 kHz, 10 kHz harmonic)",
                          lo=0.0, hi=200_000.0)
     stream_hz: float = _f(0.0, "open-loop (initialisation, identification) sample rate (Hz); 0: the servo rate, "
-                               "so the initialised state carries into tracking (the twin restarts on a rate change)",
+                               "so the initialised state carries into tracking (the twin restarts on a rate "
+                               "change), and 1 kHz for validate and feedforward",
                           lo=0.0, hi=200_000.0)
 
 

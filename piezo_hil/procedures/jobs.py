@@ -48,6 +48,15 @@ def open_loop_rate_hz(cfg: Config) -> int:
     return int(round(cfg.rates.stream_hz if cfg.rates.stream_hz > 0 else servo_rate_hz(cfg)))
 
 
+PSEUDO_STATIC_RATE_HZ = 1000     # validate, feedforward: they initialise themselves, slow inputs
+
+
+def pseudo_static_rate_hz(cfg: Config) -> int:
+    """The rate of validate and feedforward: rates.stream_hz, or 1 kHz when it is 0 (they start
+    with their own initialisation, so no state has to carry over, and their inputs are slow)."""
+    return int(round(cfg.rates.stream_hz)) if cfg.rates.stream_hz > 0 else PSEUDO_STATIC_RATE_HZ
+
+
 def init_config(cfg: Config, rate_hz: int) -> InitConfig:
     i = cfg.init
     return InitConfig(bottom_v=i.bottom_v, top_v=i.top_v, rate_v_per_s=i.rate_v_per_s, hold_s=i.hold_s,
@@ -240,7 +249,7 @@ def validate_job(ctx: JobContext) -> dict[str, Any]:
     b = _need_bridge(ctx)
     params = model_params(ctx)
     cfg = ctx.config
-    rate = open_loop_rate_hz(cfg)
+    rate = pseudo_static_rate_hz(cfg)
     if b.phase == "armed":
         b.disarm()
     vc = ValidationConfig(rate_v_per_s=cfg.identify.rate_v_per_s, bottom_v=cfg.identify.loop_bottom_v,
@@ -261,7 +270,7 @@ def feedforward_job(ctx: JobContext) -> dict[str, Any]:
     b = _need_bridge(ctx)
     params = model_params(ctx)
     cfg = ctx.config
-    rate = open_loop_rate_hz(cfg)
+    rate = pseudo_static_rate_hz(cfg)
     if b.phase == "armed":
         b.disarm()
     f = cfg.feedforward

@@ -114,6 +114,7 @@ def test_init_validate_feedforward(session: Path, monkeypatch: pytest.MonkeyPatc
     monkeypatch.chdir(session)
     slow = ["--set", "rates.stream_hz=2000"]          # open loop only: any rate will do
     assert main(["init", *FAST, *slow, "--no-mcap"]) == 0
+    slow = []                                          # validate and feedforward: 1 kHz by default
     assert "init.y_top_um" in capsys.readouterr().out
     assert main(["validate", *FAST, *slow, "--experiments", "first-order-ascending", "--no-mcap"]) == 0
     out = capsys.readouterr().out
