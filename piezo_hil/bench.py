@@ -423,6 +423,9 @@ def markdown(run: BenchRun) -> str:
               "200 Hz dominates the residual) and adapts more slowly; the thesis's settings are in the row "
               "above it.",
               "- PID at 10 kHz has no notch: the 5.6 kHz resonance is above the Nyquist frequency.",
+              "- Cost: the controllers are plain Python. The goal of at most 10 µs per tick for an ARC with "
+              "10 parameters (half of a 50 kHz loop's 20 µs) is met by the 4-parameter ARC; the "
+              "10-parameter harmonic ARC is above it in this run (see its row).",
               "- Table 3.3's MSE figures are as the thesis prints them (µm²): Bashash & Jalili's are about "
               "three orders of magnitude above the thesis's own, although their max errors are alike."]
     return "\n".join(lines) + "\n"
