@@ -5,6 +5,12 @@ progress callback sees the run advance and the recorder gets blocks), and keeps
 a continuous time axis across the waveforms it plays. The bridge's safe output
 is set to the session's hold voltage: configure and disarm ramp the output to
 it, so a session that ends where it holds leaves the hysteresis state alone.
+
+A bridge handed over holding the stage at the session's rate — armed, or disarmed with
+its safe output at ``held_v``, the input the stage holds (the service and ``run`` keep the
+stage held between jobs, docs/service.md) — is not configured again: the session starts
+from ``held_v``. With ``keep_armed`` the session leaves the bridge armed, holding its last
+input; otherwise disarmed, which with the safe output at the hold does not move the stage.
 """
 
 from __future__ import annotations
@@ -79,7 +85,8 @@ class OpenLoopSession:
 
     def __init__(self, bridge: Bridge, *, rate_hz: int = 1000, u_min_v: float = -2.0, u_max_v: float = 10.0,
                  hold_v: float | None = None, rec: Any = None, progress: Progress | None = None,
-                 chunk_s: float = 10.0) -> None:
+                 chunk_s: float = 10.0, keep_armed: bool = False, held_v: float | None = None,
+                 bridge_opts: dict[str, Any] | None = None, safe_v: float | None = None) -> None:
         self.bridge = bridge
         self.rate_hz = int(rate_hz)
         self.u_min_v = float(u_min_v)
@@ -89,22 +96,56 @@ class OpenLoopSession:
         self.progress = progress
         self.chunk = max(1, int(chunk_s * self.rate_hz))
         self.t_next_s = 0.0
-        self.last_u_v = self.hold_v
+        # the output the bridge ramps to when disarmed or faulted; by default the hold, so that a
+        # disarm at the end leaves the stage where it is
+        self.safe_v = self.hold_v if safe_v is None else float(safe_v)
+        self.last_u_v = self.safe_v        # a bridge just configured and armed outputs its safe value
+        self.keep_armed = keep_armed
+        self.bridge_opts = dict(bridge_opts or {})      # further BridgeConfig fields (slew, watchdog)
+        self.held_v = held_v
+        self.reused = False
         self._armed = False
 
+    def _reuse(self) -> str | None:
+        """How a bridge handed over holding the stage can be used without configuring it again:
+        "armed" (held armed at this rate) or "configured" (disarmed at this rate, its safe output
+        the input the stage holds: arming again does not move it)."""
+        cfg = getattr(self.bridge, "config", None)
+        phase = getattr(self.bridge, "phase", None)
+        if cfg is None or int(cfg.sample_rate_hz) != self.rate_hz or not (
+                cfg.u_min_v <= self.u_min_v + 1e-9 and cfg.u_max_v >= self.u_max_v - 1e-9):
+            return None
+        if phase == "armed":
+            return "armed"
+        if phase == "configured" and self.held_v is not None and abs(cfg.safe_v - self.held_v) < 1e-9:
+            return "configured"
+        return None
+
     def __enter__(self) -> OpenLoopSession:
-        self.bridge.configure(BridgeConfig(sample_rate_hz=self.rate_hz, u_min_v=self.u_min_v,
-                                           u_max_v=self.u_max_v, safe_v=self.hold_v))
-        self.bridge.arm()
+        how = self._reuse()
+        if how is not None:
+            self.reused = True          # the stage is held: configuring again could move it
+            if self.held_v is not None:
+                self.last_u_v = float(self.held_v)
+            if how == "configured":
+                self.bridge.arm()
+        else:
+            if getattr(self.bridge, "phase", None) == "armed":
+                self.bridge.disarm()
+            self.bridge.configure(BridgeConfig(sample_rate_hz=self.rate_hz, u_min_v=self.u_min_v,
+                                               u_max_v=self.u_max_v, safe_v=self.safe_v, **self.bridge_opts))
+            self.bridge.arm()
         self._armed = True
         self.rec.event("config", "open-loop session", rate_hz=self.rate_hz, u_min_v=self.u_min_v,
-                       u_max_v=self.u_max_v, hold_v=self.hold_v)
+                       u_max_v=self.u_max_v, hold_v=self.hold_v, safe_v=self.safe_v,
+                       reused_held_bridge=how or "no")
         return self
 
-    def __exit__(self, *exc: object) -> None:
+    def __exit__(self, exc_type: object, *exc: object) -> None:
         if self._armed:
             self._armed = False
-            self.bridge.disarm()
+            if not (self.keep_armed and exc_type is None):
+                self.bridge.disarm()
 
     def check(self, u_v: np.ndarray, what: str) -> None:
         """Refuse a waveform beyond the allowed range before anything moves."""
