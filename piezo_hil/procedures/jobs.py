@@ -5,8 +5,8 @@ procedures of this package, reports progress, honours a stop at every chunk or e
 ``HOOK_TICKS`` ticks, and keeps the stage state between jobs:
 
 * the open-loop steps (init, identify) run at ``rates.stream_hz`` — by default the servo
-  rate, so that the initialised state carries into tracking (the emulated bridge starts a fresh
-  twin when the sample rate changes; a bench does not care);
+  rate, so that the held, initialised stage is handed to tracking without reconfiguring (a
+  rate change itself keeps the stage's state, on a bench and on the twin);
 * while a job drives the stage, the bridge's safe output is the input the stage is held at
   (``init.bottom_v`` after the initialisation, ``trajectory.start_v`` for tracking), so that a
   disarm — at the end of a step, on a stop or a fault — does not disturb the hysteresis state;

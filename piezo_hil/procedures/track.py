@@ -104,8 +104,7 @@ def full_loop_initialise(bridge: Bridge, init: InitConfig | None = InitConfig(),
     ``init=None``: the stage is already initialised and held), then the way to the start input
     and its hold, all open loop at ``rate_hz``. Returns the measured position at the end (µm).
 
-    Run it at the sample rate of the tracking that follows: the emulated bridge starts a fresh
-    twin when the sample rate is reconfigured, which would lose the initialised state. The
+    A later reconfiguration to another sample rate keeps the stage's state. The
     bridge is left holding ``start.start_v`` (armed with ``keep_armed``, else disarmed with
     that as its safe output)."""
     rate_hz = int(rate_hz)
