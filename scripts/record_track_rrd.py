@@ -28,7 +28,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from piezo_hil.control.arc import ARC, ARCConfig  # noqa: E402
 from piezo_hil.hal import open_bridge  # noqa: E402
-from piezo_hil.procedures.track import InitConfig, track  # noqa: E402
+from piezo_hil.procedures.initialise import InitConfig  # noqa: E402
+from piezo_hil.procedures.track import StartConfig, track  # noqa: E402
 from piezo_hil.telemetry.publisher import Publisher  # noqa: E402
 from piezo_hil.telemetry.rerun_sink import RerunSink  # noqa: E402
 from piezo_hil.trajectories import Sine  # noqa: E402
@@ -67,7 +68,8 @@ def main() -> None:
                          "its default 1 kHz draws a short run's loop as a few dots)")
     a = ap.parse_args()
     ctrl, traj, start_v, offset = make_case(a.case)
-    init = InitConfig(rate_v_per_s=10.0, hold_s=0.5, start_v=start_v)
+    init = InitConfig(rate_v_per_s=10.0, hold_s=0.5)
+    start = StartConfig(start_v=start_v, hold_s=0.5, rate_v_per_s=10.0)
     t0 = time.perf_counter()
     b = open_bridge("twin://?seed=1")
     pub = Publisher([functools.partial(RerunSink, save=a.out, loop_rate_hz=a.loop_rate_hz)])
@@ -77,7 +79,7 @@ def main() -> None:
         bridge_info=b.info.as_dict(), term_names=ctrl.term_names, theta_names=ctrl.theta_names,
         sample_rate_hz=a.rate_hz)
     try:
-        res = track(b, ctrl, traj, rate_hz=a.rate_hz, periods=a.periods, initialise=init,
+        res = track(b, ctrl, traj, rate_hz=a.rate_hz, periods=a.periods, initialise=init, start=start,
                     anchor_offset_um=offset, rec=_NoOpenLoopBlocks(rec))
     finally:
         summary = rec.close()
