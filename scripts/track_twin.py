@@ -80,38 +80,42 @@ def identified_dahl_params(seed: int = 1):  # type: ignore[no-untyped-def]
     return fit_outer_loop(outer_loop(np.arange(u.size) / fs, u, y, "twin major loop")).params
 
 
-def arc_dahl_10um() -> ARC:
+def identified_step_fit(seed: int = 1):  # type: ignore[no-untyped-def]
+    """§3.2.2's 2 V step on this twin from the (quick) initialised state at 0 V, fitted."""
+    from piezo_hil.identification.dynamics import step_response
+
+    b = open_bridge(f"twin://?seed={seed}")
+    full_loop_initialise(b, InitConfig(rate_v_per_s=10.0, hold_s=0.5), rate_hz=50_000)
+    fit, _, _ = step_response(b)
+    b.close()
+    return fit
+
+
+def arc_dahl_10um(dynamics: bool = True) -> ARC:
+    """§3.5: ARC + Dahl disturbance feedforward, Γ scaled for 10 µm (see :func:`arc_dahl_span`)."""
+    return arc_dahl_span(10.0, dynamics)
+
+
+def arc_dahl_span(span_um: float, dynamics: bool = True):  # type: ignore[no-untyped-def]
     """§3.5: ARC + Dahl disturbance feedforward. With the hysteresis fed forward the slope the
     ARC sees is the model's k, so the bounds come from ku = (0.7, 1.2)·k (§3.4.1's way); Γ is
-    scaled by (2.4/10)² for the larger regressor."""
-    from piezo_hil.control.arc import ARCFeedforward, DisturbanceFeedforward
-    from piezo_hil.identification.dynamics import PhysicalRanges, arc_config_from_ranges
-    from piezo_hil.models.dahl import DahlModel
-
-    p = identified_dahl_params()
-    cfg = arc_config_from_ranges(PhysicalRanges(ku=(0.7 * p.k, 1.2 * p.k), offset=1.0))
-    s = (2.4 / 10.0) ** 2
-    g = cfg.gamma
-    cfg = cfg.with_(gamma=(g[0] * s, g[1] * s, g[2] * s, g[3]))
-    model = DahlModel(p)
-    model.reset_initialised()           # the state the full-loop initialisation leaves
-    return ARCFeedforward(cfg, DisturbanceFeedforward.from_dahl(model))
-
-
-def arc_dahl_span(span_um: float):  # type: ignore[no-untyped-def]
-    """ARC + Dahl FF as :func:`arc_dahl_10um`, Γ scaled for a trajectory spanning ``span_um``."""
-    from piezo_hil.control.arc import ARCFeedforward, DisturbanceFeedforward
+    scaled by (2.4/span)² for the larger regressor. With ``dynamics`` the model is driven at
+    the hysteresis output g_d = H⁻¹ y_d of the identified step dynamics (StageDynamicsInverse);
+    without, at y_d itself."""
+    from piezo_hil.control.arc import ARCFeedforward, DisturbanceFeedforward, StageDynamicsInverse
     from piezo_hil.identification.dynamics import PhysicalRanges, arc_config_from_ranges
     from piezo_hil.models.dahl import DahlModel
 
     p = _dahl_cache.get("p") or _dahl_cache.setdefault("p", identified_dahl_params())
+    fit = _dahl_cache.get("step") or _dahl_cache.setdefault("step", identified_step_fit())
     cfg = arc_config_from_ranges(PhysicalRanges(ku=(0.7 * p.k, 1.2 * p.k), offset=1.0))
     s = min(1.0, (2.4 / span_um) ** 2)
     g = cfg.gamma
     cfg = cfg.with_(gamma=(g[0] * s, g[1] * s, g[2] * s, g[3]))
     model = DahlModel(p)
-    model.reset_initialised()
-    return ARCFeedforward(cfg, DisturbanceFeedforward.from_dahl(model))
+    model.reset_initialised()           # the state the full-loop initialisation leaves
+    dyn = StageDynamicsInverse.from_step_fit(fit) if dynamics else None
+    return ARCFeedforward(cfg, DisturbanceFeedforward.from_dahl(model), dynamics=dyn)
 
 
 _dahl_cache: dict[str, object] = {}
@@ -169,6 +173,8 @@ ROWS = [
     Row("ARC + displacement harmonic 1, 9 um 100 Hz sine, 10 kHz", displacement_9um,
         Sine(9.0, 100.0), 10_000, (None, None, 23.0), start_v=-2.0, anchor_offset_um=1.5),
     Row("ARC + Dahl FF, 10 um 100 Hz sine, 50 kHz (§3.5.1)", arc_dahl_10um,
+        Sine(10.0, 100.0), 50_000, (None, None, 16.0), start_v=-2.0, anchor_offset_um=1.5),
+    Row("  same, FF driven at y_d (no dynamics inverse)", lambda: arc_dahl_10um(False),
         Sine(10.0, 100.0), 50_000, (None, None, 16.0), start_v=-2.0, anchor_offset_um=1.5),
     Row("  ARC alone, same 10 um sine", arc_10um,
         Sine(10.0, 100.0), 50_000, (None, None, None), start_v=-2.0, anchor_offset_um=1.5),

@@ -295,25 +295,87 @@ class DisturbanceFeedforward:
 FF_TERM_NAMES: tuple[str, ...] = TERM_NAMES + ("u_ff", "x2")
 
 
+class StageDynamicsInverse:
+    """The hysteresis output g_d that produces y_d through the stage's identified dynamics.
+
+    The hysteresis acts on g_t(u) *before* the domain-switching dynamics (eq. 3.1), so the
+    friction to feed forward is the model's at g_d, not at y_d. With the §3.2.2 step fit
+    y/g = e^{-td s} [a/(1 + τ1 s) + (1 - a)/(1 + τ2 s)] (delay td; measured position):
+
+        g_d = (1 + td s)(1 + τ1 s)(1 + τ2 s) / (1 + c s) · y_d,   c = a τ2 + (1 - a) τ1,
+
+    with the delay inverted to first order and the third-order term dropped: the numerator
+    is y_d + (td + τ1 + τ2) ẏ_d + (τ1 τ2 + td (τ1 + τ2)) ÿ_d, which the trajectory filter
+    gives exactly, and 1/(1 + c s) is a first-order lag integrated exactly for a held input.
+    ``StageDynamicsInverse(delay_s=T)`` alone is a pure lead, g_d = y_d + T ẏ_d.
+    """
+
+    def __init__(self, fast_fraction: float = 1.0, tau1_s: float = 0.0, tau2_s: float = 0.0,
+                 delay_s: float = 0.0) -> None:
+        for name, v in (("tau1_s", tau1_s), ("tau2_s", tau2_s), ("delay_s", delay_s)):
+            if not (v >= 0.0 and math.isfinite(v)):
+                raise ConfigError(f"StageDynamicsInverse: {name}={v} must be a finite time >= 0 s")
+        if not 0.0 <= fast_fraction <= 1.0:
+            raise ConfigError(f"StageDynamicsInverse: fast_fraction={fast_fraction} must lie in [0, 1]")
+        a, t1, t2, td = float(fast_fraction), float(tau1_s), float(tau2_s), float(delay_s)
+        self.c1 = td + t1 + t2
+        self.c2 = t1 * t2 + td * (t1 + t2)
+        self.c_s = a * t2 + (1.0 - a) * t1
+        self._g = 0.0
+        self._n = 0.0
+        self._dt = -1.0
+        self._decay = 0.0
+
+    @classmethod
+    def from_step_fit(cls, fit: object) -> StageDynamicsInverse:
+        """From an identified step (``identification.dynamics.StepFit``)."""
+        return cls(fit.fast_fraction, fit.tau1_s, fit.tau2_s, fit.delay_s)  # type: ignore[attr-defined]
+
+    def reset(self, y0_um: float) -> None:
+        """At rest at y0: g_d = y0."""
+        self._g = float(y0_um)
+        self._n = float(y0_um)
+
+    def step(self, yd: float, yd_dot: float, yd_ddot: float, dt_s: float) -> float:
+        n = yd + self.c1 * yd_dot + self.c2 * yd_ddot
+        if self.c_s <= 0.0:
+            self._g = n
+            return n
+        if dt_s != self._dt:
+            self._dt = dt_s
+            self._decay = math.exp(-dt_s / self.c_s)
+        # first-order lag, exact for the numerator held over the step
+        self._g = n + (self._g - n) * self._decay
+        return self._g
+
+
 class ARCFeedforward(ARC):
-    """ARC + hysteresis disturbance feedforward (§3.5, fig. 3.11): u = x2 + u_ff(y_d).
+    """ARC + hysteresis disturbance feedforward (§3.5, fig. 3.11): u = x2 + u_ff.
 
     The feedforward is computed from the desired trajectory, outside the feedback
     loop; the ARC's regressor keeps its own integrator state x2. The limits apply to
     the total u: x2 is clamped to [u_min - u_ff, u_max - u_ff].
+
+    Without ``dynamics`` the model is driven by y_d itself (u_ff = u_h(y_d)). With a
+    :class:`StageDynamicsInverse` it is driven by g_d, the hysteresis output that gives y_d
+    through the stage's dynamics (eq. 3.1: the hysteresis acts before them); the reference
+    passed to ``step`` must then carry ÿ_d (the trajectory filter's Ref does).
     """
 
     term_names = FF_TERM_NAMES
 
     def __init__(self, cfg: ARCConfig, feedforward: HysteresisFeedforward,
-                 basis: Basis | None = None) -> None:
+                 basis: Basis | None = None, dynamics: StageDynamicsInverse | None = None) -> None:
         super().__init__(cfg, basis)
         self.feedforward = feedforward
+        self.dynamics = dynamics
         self._ff_step = feedforward.step
         self._uff = 0.0
 
     def reset(self, y0_um: float, u0_v: float) -> None:
         """``u0_v`` is the total input now applied; the feedforward is evaluated at y0."""
+        if self.dynamics is not None:
+            self.dynamics.reset(y0_um)
         self._uff = self._ff_step(y0_um)
         super().reset(y0_um, u0_v - self._uff)
         self._x2 = float(u0_v) - self._uff
@@ -321,7 +383,8 @@ class ARCFeedforward(ARC):
 
     def step(self, y_um: float, ref: Sequence[float], dt_s: float) -> float:
         yd = ref[0]
-        uff = self._ff_step(yd)
+        dyn = self.dynamics
+        uff = self._ff_step(yd if dyn is None else dyn.step(yd, ref[1], ref[2], dt_s))   # at g_d
         self._uff = uff
         u = self._step(y_um, yd, ref[1], dt_s, uff)
         self._last = self._last + (uff, self._x2)
