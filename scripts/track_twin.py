@@ -119,6 +119,7 @@ def arc_dahl_span(span_um: float, dynamics: bool = True):  # type: ignore[no-unt
 
 
 _dahl_cache: dict[str, object] = {}
+_opts: dict[str, bool] = {"rest": True}
 
 
 def table_3_3(init: InitConfig, only: str = "") -> None:
@@ -138,7 +139,7 @@ def table_3_3(init: InitConfig, only: str = "") -> None:
         b = open_bridge("twin://?seed=1")
         try:
             span = float(np.ptp(traj.evaluate(np.linspace(0, traj.period_s or 1.0, 20_001))[0]))
-            res = track(b, arc_dahl_span(span), traj, rate_hz=50_000, periods=periods[key],
+            res = track(b, offset_at_rest(arc_dahl_span(span), _opts["rest"]), traj, rate_hz=50_000, periods=periods[key],
                         initialise=InitConfig(rate_v_per_s=init.rate_v_per_s, hold_s=init.hold_s, start_v=-2.0),
                         anchor_offset_um=1.5)  # type: ignore[arg-type]
             m, t = res.metrics["measured"], res.metrics["true"]
@@ -199,6 +200,15 @@ def noise_floor_nm(init: InitConfig, rate_hz: int, period_s: float, seed: int = 
     return float(np.mean(np.max(np.abs(w), axis=1)) * 1e3)
 
 
+def offset_at_rest(ctrl: object, on: bool) -> object:
+    """θ̂4(0) from the start point (ARCConfig.theta4_at_rest) for every ARC variant: the twin's
+    sensor reads -0.5 µm at 0 V after initialisation (-3.06 µm at -2 V), where θ̂(0) = [1.6, 600,
+    600, 0] puts the design model's rest at y = u; read in ``reset``, so set before tracking."""
+    if isinstance(ctrl, ARC):
+        ctrl.cfg = ctrl.cfg.with_(theta4_at_rest=on)
+    return ctrl
+
+
 def fmt(v: float | None) -> str:
     return "-" if v is None else f"{v:.3g}"
 
@@ -209,7 +219,10 @@ def main() -> None:
     ap.add_argument("--rows", default="", help="comma-separated substrings of row names")
     ap.add_argument("--periods", type=float, default=20.0)
     ap.add_argument("--table33", action="store_true", help="run Table 3.2's profiles (ARC + Dahl FF) instead")
+    ap.add_argument("--theta4", choices=("rest", "zero"), default="rest",
+                    help="θ̂4(0): at rest at the start point (default) or the thesis's 0")
     a = ap.parse_args()
+    _opts["rest"] = a.theta4 == "rest"
     base = InitConfig() if a.init == "thesis" else InitConfig(rate_v_per_s=10.0, hold_s=0.5)
     if a.table33:
         table_3_3(base, a.rows)
@@ -223,7 +236,7 @@ def main() -> None:
         t0 = time.perf_counter()
         b = open_bridge("twin://?seed=1")
         try:
-            res = track(b, r.make(), r.traj, rate_hz=r.rate_hz, periods=a.periods, initialise=init,
+            res = track(b, offset_at_rest(r.make(), _opts["rest"]), r.traj, rate_hz=r.rate_hz, periods=a.periods, initialise=init,
                         anchor_offset_um=r.anchor_offset_um)  # type: ignore[arg-type]
             m, t = res.metrics["measured"], res.metrics["true"]
             meas = f"{m.e_M_nm:6.1f} / {m.L2_nm:6.2f} / {m.e_F_nm:6.2f}"

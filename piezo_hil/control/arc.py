@@ -64,6 +64,9 @@ class ARCConfig:
     d_max: float
     u_min_v: float = -2.0
     u_max_v: float = 10.0
+    # start theta4 where the design model (eq. 3.5) is at rest at the start point:
+    # theta4(0) = theta2(0) y0 - theta3(0) u0, clamped to its bounds (see ARC.reset)
+    theta4_at_rest: bool = False
 
     def __post_init__(self) -> None:
         n = len(self.theta0)
@@ -89,6 +92,8 @@ class ARCConfig:
                 raise ConfigError(f"ARC config: {name}={getattr(self, name)} must be > 0")
         if not self.d_max >= 0.0:
             raise ConfigError(f"ARC config: d_max={self.d_max} must be >= 0")
+        if not isinstance(self.theta4_at_rest, bool):
+            raise ConfigError(f"ARC config: theta4_at_rest={self.theta4_at_rest!r} must be true or false")
         if not self.u_min_v < self.u_max_v:
             raise ConfigError(f"ARC config: u_min_v={self.u_min_v} must be below u_max_v={self.u_max_v}")
 
@@ -180,6 +185,15 @@ class ARC(LoggedTerms):
             self.basis.reset()
         self.saturated = False
         self._last = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, self._x2, 0.0)
+        self._offset_at_rest(y0_um)
+
+    def _offset_at_rest(self, y0_um: float) -> None:
+        """With ``cfg.theta4_at_rest``: θ̂4(0) so that -θ̂2 y0 + θ̂3 x2(0) + θ̂4 = 0, i.e. the
+        design model at rest where the stage is. θ̂(0) is otherwise arbitrary (§3.4.1); θ̂4 = 0
+        is at rest only if the stage sits at y = (θ̂3/θ̂2) u, which the sensor's zero need not be."""
+        if self.cfg.theta4_at_rest:
+            t4 = self._th[1] * float(y0_um) - self._th[2] * self._x2
+            self._th[3] = min(max(t4, self._lo[3]), self._hi[3])
 
     # --- one tick ---------------------------------------------------------
     def step(self, y_um: float, ref: Sequence[float], dt_s: float) -> float:
@@ -379,6 +393,7 @@ class ARCFeedforward(ARC):
         self._uff = self._ff_step(y0_um)
         super().reset(y0_um, u0_v - self._uff)
         self._x2 = float(u0_v) - self._uff
+        self._offset_at_rest(y0_um)
         self._last = self._last + (self._uff, self._x2)
 
     def step(self, y_um: float, ref: Sequence[float], dt_s: float) -> float:

@@ -272,11 +272,12 @@ def load_controller_config(path: str | Path) -> tuple[ARCConfig, dict[str, Any]]
     bad = sorted(set(arc) - allowed)
     if bad:
         raise ConfigError(f"controller config {p}: unknown key(s) in 'arc': {bad}; allowed: {sorted(allowed)}")
-    missing = sorted(allowed - set(arc) - {"u_min_v", "u_max_v"})
+    missing = sorted(allowed - set(arc) - {"u_min_v", "u_max_v", "theta4_at_rest"})
     if missing:
         raise ConfigError(f"controller config {p}: 'arc' lacks key(s) {missing}")
     try:
-        kw = {k: (tuple(float(x) for x in v) if isinstance(v, list) else float(v)) for k, v in arc.items()}
+        kw = {k: (v if isinstance(v, bool) else tuple(float(x) for x in v) if isinstance(v, list) else float(v))
+              for k, v in arc.items()}
     except (TypeError, ValueError):
         raise ConfigError(f"controller config {p}: 'arc' values must be numbers or lists of numbers") from None
     return ARCConfig(**kw), doc.get("identification", {})  # type: ignore[arg-type]
