@@ -118,6 +118,26 @@ def arc_dahl_span(span_um: float, dynamics: bool = True):  # type: ignore[no-unt
     return ARCFeedforward(cfg, DisturbanceFeedforward.from_dahl(model), dynamics=dyn)
 
 
+def identified_theta0(ctrl: ARC, span_um: float, start_v: float = 0.0) -> ARC:
+    """θ̂1..θ̂3(0) from the identified step (b0, τ) and k_u, the chord slope of a quasi-static loop
+    of the trajectory's span from its start input (§3.3.1's definition of k_u), both measured on
+    a fresh twin after a full-loop initialisation; clamped to the bounds."""
+    from piezo_hil.identification.dynamics import loop_slope, theta0_from
+
+    fit = _dahl_cache.get("step") or _dahl_cache.setdefault("step", identified_step_fit())
+    key = f"ku {span_um} {start_v}"
+    if key not in _dahl_cache:
+        b = open_bridge("twin://?seed=1")
+        full_loop_initialise(b, InitConfig(rate_v_per_s=10.0, hold_s=0.5, start_v=start_v), rate_hz=1000)
+        _dahl_cache[key] = loop_slope(b, span_um, start_v).ku_um_per_v
+        b.close()
+    th = theta0_from(fit, _dahl_cache[key])  # type: ignore[arg-type]
+    c = ctrl.cfg
+    th0 = tuple(min(max(t, lo), hi) for t, lo, hi in zip(th[:3], c.theta_min, c.theta_max))
+    ctrl.cfg = c.with_(theta0=th0 + c.theta0[3:])
+    return ctrl
+
+
 _dahl_cache: dict[str, object] = {}
 _opts: dict[str, bool] = {"rest": True}
 
@@ -162,14 +182,22 @@ def arc_10um() -> ARC:
 ROWS = [
     Row("ARC, 2.4 um 100 Hz sine, 50 kHz (Table 3.1)", lambda: ARC(ARCConfig.thesis_ch3()),
         Sine(2.4, 100.0), 50_000, (50.4, 7.08, 10.3)),
+    Row("  same, θ̂(0) identified (step fit, k_u of the loop)",
+        lambda: identified_theta0(ARC(ARCConfig.thesis_ch3()), 2.4),
+        Sine(2.4, 100.0), 50_000, (50.4, 7.08, 10.3)),
     Row("ARC + time harmonics 1,3,5, same sine, 10 kHz (§4.5.2)", lambda: arc_time_harmonics(100.0),
         Sine(2.4, 100.0), 10_000, (33.6, 4.36, 3.07)),
     Row("  same, harmonics 1..5, twin-tuned", lambda: twin_tuned_harmonics(100.0),
+        Sine(2.4, 100.0), 10_000, (33.6, 4.36, 3.07)),
+    Row("  same, twin-tuned, θ̂(0) identified", lambda: identified_theta0(twin_tuned_harmonics(100.0), 2.4),
         Sine(2.4, 100.0), 10_000, (33.6, 4.36, 3.07)),
     Row("ARC + time harmonics 1,3,5, 50 Hz pseudo-triangle, 10 kHz", lambda: arc_time_harmonics(50.0),
         PseudoTriangle(2.4, 50.0), 10_000, (None, None, 7.22)),
     Row("  same, harmonics 1..9, twin-tuned",
         lambda: twin_tuned_harmonics(50.0, tuple(range(1, 10)), k=8000.0, g_h=1e5),
+        PseudoTriangle(2.4, 50.0), 10_000, (None, None, 7.22)),
+    Row("  same, harmonics 1..9, twin-tuned, θ̂(0) identified",
+        lambda: identified_theta0(twin_tuned_harmonics(50.0, tuple(range(1, 10)), k=8000.0, g_h=1e5), 2.4),
         PseudoTriangle(2.4, 50.0), 10_000, (None, None, 7.22)),
     Row("ARC + displacement harmonic 1, 9 um 100 Hz sine, 10 kHz", displacement_9um,
         Sine(9.0, 100.0), 10_000, (None, None, 23.0), start_v=-2.0, anchor_offset_um=1.5),

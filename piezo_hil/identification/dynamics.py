@@ -231,6 +231,57 @@ def frequency_response(bridge: Bridge, offsets_v: tuple[float, ...] = (-1.0, 0.0
     return FrequencyResponse(freqs, tuple(offsets_v), gain, phase, amp_v)
 
 
+# --------------------------------------------------------------------- loop slope k_u (§3.3.1)
+@dataclass(frozen=True)
+class LoopSlope:
+    """k_u as §3.3.1 defines it: the slope of the loop that covers the desired operation."""
+
+    ku_um_per_v: float          # chord: output span / input span of the settled loop
+    u_span_v: float
+    y_span_um: float
+    start_v: float
+
+
+def loop_slope(bridge: Bridge, span_um: float, start_v: float = 0.0, freq_hz: float = 1.0,
+               cycles: int = 3, rate_hz: int = 1000, u_min_v: float = -2.0,
+               u_max_v: float = 10.0) -> LoopSlope:
+    """Cycle u = start + A/2 (1 - cos 2πft) slowly (quasi-static, default 1 Hz) from ``start_v``
+    and return the chord slope of the last cycle; A is refined twice so that the loop spans
+    ``span_um``. The bridge should hold ``start_v`` after a full-loop initialisation; it is
+    left there (the cycles end at the start input)."""
+    if not span_um > 0.0:
+        raise ConfigError(f"loop_slope: span_um={span_um} must be > 0")
+    fs = rate_hz
+    bridge.configure(BridgeConfig(sample_rate_hz=fs, u_min_v=u_min_v, u_max_v=u_max_v, safe_v=start_v))
+    n = int(round(cycles * fs / freq_hz))
+    t = np.arange(n + 1) / fs
+    shape = 0.5 * (1.0 - np.cos(2 * math.pi * freq_hz * t))
+    last = int(round(fs / freq_hz))
+    a_v = span_um / 1.2                                    # first guess: the thesis's upper k_u
+    bridge.arm()
+    try:
+        for _ in range(3):
+            if start_v + a_v > u_max_v:
+                raise ConfigError(f"loop_slope: a {span_um} um loop from {start_v} V needs more than "
+                                  f"{u_max_v} V")
+            u = start_v + a_v * shape
+            y = bridge.stream(u).y_um
+            y_span = float(np.ptp(y[-last:]))
+            if y_span <= 0.0:
+                raise DataError("loop_slope: the output did not move")
+            ku = y_span / a_v
+            a_v = span_um / ku
+    finally:
+        bridge.disarm()
+    return LoopSlope(ku, float(np.ptp(u[-last:])), y_span, start_v)
+
+
+def theta0_from(fit: StepFit, ku_um_per_v: float, theta4: float = 0.0) -> tuple[float, float, float, float]:
+    """θ̂(0) of eq. 3.5 from an identified step (b0 = fast fraction, τ = τ2) and k_u."""
+    b0, tau = fit.fast_fraction, fit.tau2_s
+    return (1.0 / (b0 * ku_um_per_v), 1.0 / (tau * b0 * ku_um_per_v), 1.0 / (tau * b0), theta4)
+
+
 # --------------------------------------------------------------------- saved configuration
 def save_controller_config(path: str | Path, cfg: ARCConfig, identification: dict[str, Any] | None = None) -> Path:
     """Write the ARC configuration (and what it was derived from) as versioned JSON."""
