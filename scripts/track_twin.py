@@ -43,7 +43,8 @@ class Row:
 
 
 def twin_tuned_harmonics(freq_hz: float, hs: tuple[int, ...] = (1, 2, 3, 4, 5), k: float = 6000.0,
-                         g_h: float = 3e5, g13: tuple[float, ...] = (4.0, 4e5, 4e5, 2e6)) -> ARC:
+                         g_h: float = 3e5, g13: tuple[float, ...] = (4.0, 4e5, 4e5, 2e6),
+                         identified: bool = False) -> ARC:
     """Time harmonics including even ones (the twin's loop is asymmetric, so 200 Hz dominates the
     error of a 100 Hz sine), slower adaptation than §4.5.1 (whose harmonic gain 2e6 oscillates
     near 920 Hz on the twin)."""
@@ -51,6 +52,8 @@ def twin_tuned_harmonics(freq_hz: float, hs: tuple[int, ...] = (1, 2, 3, 4, 5), 
     cfg = ARCConfig.thesis_ch4(hs)
     cfg = cfg.with_(k=k, gamma=tuple(g13) + (g_h,) * (2 * m),
                     theta_min=cfg.theta_min[:4] + (-500.0,) * (2 * m), theta_max=cfg.theta_max[:4] + (500.0,) * (2 * m))
+    if identified:
+        cfg = with_identified_theta0(cfg, 2.4)
     return arc_time_harmonics(freq_hz, hs, cfg)
 
 
@@ -118,7 +121,7 @@ def arc_dahl_span(span_um: float, dynamics: bool = True):  # type: ignore[no-unt
     return ARCFeedforward(cfg, DisturbanceFeedforward.from_dahl(model), dynamics=dyn)
 
 
-def identified_theta0(ctrl: ARC, span_um: float, start_v: float = 0.0) -> ARC:
+def with_identified_theta0(cfg: ARCConfig, span_um: float, start_v: float = 0.0) -> ARCConfig:
     """θ̂1..θ̂3(0) from the identified step (b0, τ) and k_u, the chord slope of a quasi-static loop
     of the trajectory's span from its start input (§3.3.1's definition of k_u), both measured on
     a fresh twin after a full-loop initialisation; clamped to the bounds."""
@@ -132,10 +135,16 @@ def identified_theta0(ctrl: ARC, span_um: float, start_v: float = 0.0) -> ARC:
         _dahl_cache[key] = loop_slope(b, span_um, start_v).ku_um_per_v
         b.close()
     th = theta0_from(fit, _dahl_cache[key])  # type: ignore[arg-type]
-    c = ctrl.cfg
-    th0 = tuple(min(max(t, lo), hi) for t, lo, hi in zip(th[:3], c.theta_min, c.theta_max))
-    ctrl.cfg = c.with_(theta0=th0 + c.theta0[3:])
-    return ctrl
+    th0 = tuple(min(max(t, lo), hi) for t, lo, hi in zip(th[:3], cfg.theta_min, cfg.theta_max))
+    return cfg.with_(theta0=th0 + cfg.theta0[3:])
+
+
+def ch4_scaled(freq_hz: float, hs: tuple[int, ...] = (1, 3, 5), span_um: float = 2.4) -> ARC:
+    """§4.5.1's settings with θ̂(0) identified and k, Γ scaled by θ̂1(0)/1.6: eq. 3.23's error
+    dynamics (k/θ1, γ/θ1) as the thesis chose them for θ1 = 1.6, kept at the identified θ1."""
+    cfg = with_identified_theta0(ARCConfig.thesis_ch4(hs), span_um)
+    r = cfg.theta0[0] / 1.6
+    return arc_time_harmonics(freq_hz, hs, cfg.with_(k=cfg.k * r, gamma=tuple(g * r for g in cfg.gamma)))
 
 
 _dahl_cache: dict[str, object] = {}
@@ -183,13 +192,15 @@ ROWS = [
     Row("ARC, 2.4 um 100 Hz sine, 50 kHz (Table 3.1)", lambda: ARC(ARCConfig.thesis_ch3()),
         Sine(2.4, 100.0), 50_000, (50.4, 7.08, 10.3)),
     Row("  same, θ̂(0) identified (step fit, k_u of the loop)",
-        lambda: identified_theta0(ARC(ARCConfig.thesis_ch3()), 2.4),
+        lambda: ARC(with_identified_theta0(ARCConfig.thesis_ch3(), 2.4)),
         Sine(2.4, 100.0), 50_000, (50.4, 7.08, 10.3)),
     Row("ARC + time harmonics 1,3,5, same sine, 10 kHz (§4.5.2)", lambda: arc_time_harmonics(100.0),
         Sine(2.4, 100.0), 10_000, (33.6, 4.36, 3.07)),
     Row("  same, harmonics 1..5, twin-tuned", lambda: twin_tuned_harmonics(100.0),
         Sine(2.4, 100.0), 10_000, (33.6, 4.36, 3.07)),
-    Row("  same, twin-tuned, θ̂(0) identified", lambda: identified_theta0(twin_tuned_harmonics(100.0), 2.4),
+    Row("  same, twin-tuned, θ̂(0) identified", lambda: twin_tuned_harmonics(100.0, identified=True),
+        Sine(2.4, 100.0), 10_000, (33.6, 4.36, 3.07)),
+    Row("  1,3,5, θ̂(0) identified, k and Γ scaled by θ̂1(0)/1.6", lambda: ch4_scaled(100.0),
         Sine(2.4, 100.0), 10_000, (33.6, 4.36, 3.07)),
     Row("ARC + time harmonics 1,3,5, 50 Hz pseudo-triangle, 10 kHz", lambda: arc_time_harmonics(50.0),
         PseudoTriangle(2.4, 50.0), 10_000, (None, None, 7.22)),
@@ -197,7 +208,7 @@ ROWS = [
         lambda: twin_tuned_harmonics(50.0, tuple(range(1, 10)), k=8000.0, g_h=1e5),
         PseudoTriangle(2.4, 50.0), 10_000, (None, None, 7.22)),
     Row("  same, harmonics 1..9, twin-tuned, θ̂(0) identified",
-        lambda: identified_theta0(twin_tuned_harmonics(50.0, tuple(range(1, 10)), k=8000.0, g_h=1e5), 2.4),
+        lambda: twin_tuned_harmonics(50.0, tuple(range(1, 10)), k=8000.0, g_h=1e5, identified=True),
         PseudoTriangle(2.4, 50.0), 10_000, (None, None, 7.22)),
     Row("ARC + displacement harmonic 1, 9 um 100 Hz sine, 10 kHz", displacement_9um,
         Sine(9.0, 100.0), 10_000, (None, None, 23.0), start_v=-2.0, anchor_offset_um=1.5),
@@ -231,7 +242,9 @@ def noise_floor_nm(init: InitConfig, rate_hz: int, period_s: float, seed: int = 
 def offset_at_rest(ctrl: object, on: bool) -> object:
     """θ̂4(0) from the start point (ARCConfig.theta4_at_rest) for every ARC variant: the twin's
     sensor reads -0.5 µm at 0 V after initialisation (-3.06 µm at -2 V), where θ̂(0) = [1.6, 600,
-    600, 0] puts the design model's rest at y = u; read in ``reset``, so set before tracking."""
+    600, 0] puts the design model's rest at y = u. ``ARC.reset`` reads this field (and theta0)
+    from ``ctrl.cfg``; the gains and bounds are copied at construction, so only these two may be
+    changed this way."""
     if isinstance(ctrl, ARC):
         ctrl.cfg = ctrl.cfg.with_(theta4_at_rest=on)
     return ctrl
