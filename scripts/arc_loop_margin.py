@@ -123,6 +123,23 @@ def quasi_static_slopes(span_um: float = 2.4, seed: int = 1) -> dict[str, float]
     return out
 
 
+def check_against_bridge(fs: int, f_hz: tuple[float, ...] = (20.0, 100.0, 300.0, 600.0, 900.0, 1200.0)) -> None:
+    """The G(z) used above against the small-signal response measured through the bridge."""
+    from piezo_hil.identification.dynamics import frequency_response
+
+    b = open_bridge("twin://?seed=1")
+    full_loop_initialise(b, InitConfig(rate_v_per_s=10.0, hold_s=0.5), rate_hz=fs)
+    fr = frequency_response(b, offsets_v=(0.0,), freqs_hz=f_hz, rate_hz=fs)
+    b.close()
+    g = twin_dynamics(fs, np.array(f_hz))
+    gm = fr.gain_um_per_v[0]
+    print(f"check at {fs // 1000} kHz, 35 mV sines at 0 V through the bridge: f Hz / measured gain µm/V, "
+          f"phase° / G(z)·gain(20 Hz) and its phase°")
+    for i, f in enumerate(f_hz):
+        print(f"  {f:6.0f} | {gm[i]:.3f} {fr.phase_deg[0][i]:7.1f} | "
+              f"{abs(g[i]) / abs(g[0]) * gm[0]:.3f} {np.degrees(np.angle(g[i])):7.1f}")
+
+
 def main() -> None:
     f = np.linspace(1.0, 4999.0, 20000)
     b0 = 0.7642 / (1 - 0.068)                               # fast fraction of the relaxation
@@ -149,6 +166,7 @@ def main() -> None:
     print(f"twin, 2.4 µm loop from 0 V (quasi-static, 1 Hz): u p-p {s['u_pp_v']:.3f} V, chord slope "
           f"{s['chord']:.3f}, incremental slope min / median / max {s['min']:.3f} / {s['median']:.3f} / "
           f"{s['max']:.3f} µm/V")
+    check_against_bridge(10_000)
 
 
 if __name__ == "__main__":
