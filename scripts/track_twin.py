@@ -44,7 +44,7 @@ class Row:
 
 def twin_tuned_harmonics(freq_hz: float, hs: tuple[int, ...] = (1, 2, 3, 4, 5), k: float = 6000.0,
                          g_h: float = 3e5, g13: tuple[float, ...] = (4.0, 4e5, 4e5, 2e6),
-                         identified: bool = False) -> ARC:
+                         identified: bool = False, span_um: float = 2.4) -> ARC:
     """Time harmonics including even ones (the twin's loop is asymmetric, so 200 Hz dominates the
     error of a 100 Hz sine), slower adaptation than §4.5.1 (whose harmonic gain 2e6 oscillates
     near 920 Hz on the twin)."""
@@ -53,7 +53,7 @@ def twin_tuned_harmonics(freq_hz: float, hs: tuple[int, ...] = (1, 2, 3, 4, 5), 
     cfg = cfg.with_(k=k, gamma=tuple(g13) + (g_h,) * (2 * m),
                     theta_min=cfg.theta_min[:4] + (-500.0,) * (2 * m), theta_max=cfg.theta_max[:4] + (500.0,) * (2 * m))
     if identified:
-        cfg = with_identified_theta0(cfg, 2.4)
+        cfg = with_identified_theta0(cfg, span_um)
     return arc_time_harmonics(freq_hz, hs, cfg)
 
 
@@ -208,7 +208,8 @@ ROWS = [
         lambda: twin_tuned_harmonics(50.0, tuple(range(1, 10)), k=8000.0, g_h=1e5),
         PseudoTriangle(2.4, 50.0), 10_000, (None, None, 7.22)),
     Row("  same, harmonics 1..9, twin-tuned, θ̂(0) identified",
-        lambda: twin_tuned_harmonics(50.0, tuple(range(1, 10)), k=8000.0, g_h=1e5, identified=True),
+        lambda: twin_tuned_harmonics(50.0, tuple(range(1, 10)), k=8000.0, g_h=1e5, identified=True,
+                                     span_um=PseudoTriangle(2.4, 50.0).span_um),
         PseudoTriangle(2.4, 50.0), 10_000, (None, None, 7.22)),
     Row("ARC + displacement harmonic 1, 9 um 100 Hz sine, 10 kHz", displacement_9um,
         Sine(9.0, 100.0), 10_000, (None, None, 23.0), start_v=-2.0, anchor_offset_um=1.5),
