@@ -8,21 +8,23 @@ import pytest
 from piezo_hil.errors import ConfigError
 from piezo_hil.hal import open_bridge
 from piezo_hil.identification.dynamics import StepFit, loop_slope, theta0_from
-from piezo_hil.procedures.track import InitConfig, full_loop_initialise
+from piezo_hil.procedures.initialise import InitConfig
+from piezo_hil.procedures.track import StartConfig, full_loop_initialise
 
-QUICK_INIT = InitConfig(rate_v_per_s=10.0, hold_s=0.5, start_hold_s=0.2)
+QUICK_INIT = InitConfig(rate_v_per_s=10.0, hold_s=0.5)
+QUICK_START = StartConfig(hold_s=0.2, rate_v_per_s=10.0)
 
 
 def test_loop_slope_spans_what_was_asked_on_the_twin() -> None:
     b = open_bridge("twin://?seed=3")
-    full_loop_initialise(b, QUICK_INIT, rate_hz=1000)
+    full_loop_initialise(b, QUICK_INIT, QUICK_START, rate_hz=1000)
     small = loop_slope(b, 2.4)
     b.close()
     assert small.y_span_um == pytest.approx(2.4, rel=0.03)
     assert small.ku_um_per_v == pytest.approx(small.y_span_um / small.u_span_v, rel=0.01)
     # Rayleigh-like hysteresis: a larger loop is steeper (its branches bend further)
     b = open_bridge("twin://?seed=3")
-    full_loop_initialise(b, QUICK_INIT, rate_hz=1000)
+    full_loop_initialise(b, QUICK_INIT, QUICK_START, rate_hz=1000)
     large = loop_slope(b, 6.0)
     b.close()
     assert large.ku_um_per_v > small.ku_um_per_v
@@ -31,7 +33,7 @@ def test_loop_slope_spans_what_was_asked_on_the_twin() -> None:
 
 def test_loop_slope_refuses_a_span_beyond_the_input_range() -> None:
     b = open_bridge("twin://?seed=3")
-    full_loop_initialise(b, QUICK_INIT, rate_hz=1000)
+    full_loop_initialise(b, QUICK_INIT, QUICK_START, rate_hz=1000)
     with pytest.raises(ConfigError, match="needs more than"):
         loop_slope(b, 40.0)
     with pytest.raises(ConfigError, match="span_um"):
