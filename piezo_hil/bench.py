@@ -357,6 +357,19 @@ def _t33(m: TrackingMetrics | None) -> str:
     return "–" if m is None else f"{m.max_error_pct:.2f} / {m.mse_um2:.1e}"
 
 
+def _cost_note(run: BenchRun) -> str:
+    """The 10 µs goal for an ARC with 10 parameters, against this run's harmonic-ARC rows."""
+    costs = [rr.cost_us for rr in run.results
+             if rr.cost_us is not None and "time harmonics 1,3,5" in rr.row.controller]
+    head = ("- Cost: the controllers are plain Python. The goal is at most 10 µs per tick for an ARC "
+            "with 10 parameters (half of a 50 kHz loop's 20 µs)")
+    if not costs:
+        return head + "; no 10-parameter row ran."
+    worst = max(costs)
+    verdict = "met" if worst <= 10.0 else "not met"
+    return head + f": {verdict} in this run (the ARC with time harmonics 1, 3, 5: at most {worst:.1f} µs)."
+
+
 def table_rows(run: BenchRun) -> list[list[str]]:
     lines = []
     for rr in run.results:
@@ -423,9 +436,7 @@ def markdown(run: BenchRun) -> str:
               "200 Hz dominates the residual) and adapts more slowly; the thesis's settings are in the row "
               "above it.",
               "- PID at 10 kHz has no notch: the 5.6 kHz resonance is above the Nyquist frequency.",
-              "- Cost: the controllers are plain Python. The goal of at most 10 µs per tick for an ARC with "
-              "10 parameters (half of a 50 kHz loop's 20 µs) is met by the 4-parameter ARC; the "
-              "10-parameter harmonic ARC is above it in this run (see its row).",
+              _cost_note(run),
               "- Table 3.3's MSE figures are as the thesis prints them (µm²): Bashash & Jalili's are about "
               "three orders of magnitude above the thesis's own, although their max errors are alike."]
     return "\n".join(lines) + "\n"
