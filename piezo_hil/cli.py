@@ -302,6 +302,9 @@ def main(argv: Sequence[str] | None = None, *, registry: JobRegistry | None = No
         return app.dispatch()
     except SystemExit as exc:  # --help and --version exit 0 through argparse
         return int(exc.code or 0) if isinstance(exc.code, int) or exc.code is None else EXIT_USAGE
+    except BrokenPipeError:  # the reader of our output went away (`piezo-hil config | head`): not an error
+        _silence_stdout(out)
+        return EXIT_OK
     except KeyboardInterrupt as exc:
         print(f"{PROG}: error: {'terminated' if isinstance(exc, Terminated) else 'interrupted'}", file=err)
         return exit_code_for(exc)
@@ -315,6 +318,17 @@ def main(argv: Sequence[str] | None = None, *, registry: JobRegistry | None = No
         print(f"{PROG}: error: internal error: {type(exc).__name__}: {_one_line(str(exc))} "
               "(rerun with --debug for a traceback)", file=err)
         return EXIT_INTERNAL
+
+
+def _silence_stdout(out: TextIO) -> None:
+    """Point a broken stdout at /dev/null, so that the interpreter's final flush stays quiet."""
+    try:
+        fd = out.fileno()
+    except (AttributeError, OSError, ValueError):
+        return
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    os.dup2(devnull, fd)
+    os.close(devnull)
 
 
 def _one_line(text: str) -> str:
