@@ -24,6 +24,7 @@ initialisation, max |y - mean y| over windows of two 100 Hz periods, mean over t
 from __future__ import annotations
 
 import copy
+import functools
 import math
 import time
 from collections.abc import Callable, Sequence
@@ -69,6 +70,7 @@ class Row:
     anchor_offset_um: float = 0.0
     table33: tuple[str, str] | None = None   # (Bashash & Jalili max% / MSE, thesis ARC + Dahl FF max% / MSE)
     periods: float | None = None             # None: BenchOptions.periods
+    needs_dynamics: bool = False             # make(params, step_fit): also takes the identified step (§3.2.2)
 
 
 @dataclass
@@ -103,16 +105,20 @@ def arc_span(span_um: float) -> Callable[[DahlParams], ARC]:
     return lambda _p: ARC(_scaled(ARCConfig.thesis_ch3(), span_um))
 
 
-def arc_dahl(span_um: float) -> Callable[[DahlParams], ARC]:
+def arc_dahl(span_um: float) -> Callable[..., ARC]:
     """§3.5: ARC + Dahl disturbance feedforward. With the hysteresis fed forward the slope the ARC
-    sees is the model's k, so the bounds come from ku = (0.7, 1.2)·k (§3.4.1's way)."""
+    sees is the model's k, so the bounds come from ku = (0.7, 1.2)·k (§3.4.1's way). Given the
+    identified step, the model is driven at the hysteresis output g_d = H⁻¹ y_d
+    (``StageDynamicsInverse``, docs/control.md) instead of at y_d."""
+    from piezo_hil.control.arc import StageDynamicsInverse
     from piezo_hil.identification.dynamics import PhysicalRanges, arc_config_from_ranges
 
-    def make(p: DahlParams) -> ARC:
+    def make(p: DahlParams, step_fit: Any = None) -> ARC:
         cfg = arc_config_from_ranges(PhysicalRanges(ku=(0.7 * p.k, 1.2 * p.k), offset=1.0))
         model = DahlModel(p)
         model.reset_initialised()           # the state the full-loop initialisation leaves
-        return ARCFeedforward(_scaled(cfg, span_um), DisturbanceFeedforward.from_dahl(model))
+        dyn = None if step_fit is None else StageDynamicsInverse.from_step_fit(step_fit)
+        return ARCFeedforward(_scaled(cfg, span_um), DisturbanceFeedforward.from_dahl(model), dynamics=dyn)
     return make
 
 
@@ -185,6 +191,7 @@ def all_rows() -> list[Row]:
     rows = [
         Row(T31, "ARC", arc_thesis, sine, 50_000, (50.4, 7.08, 10.3)),
         Row(T31, "ARC + Dahl FF", arc_dahl(2.4), sine, 50_000),
+        Row(T31, "ARC + Dahl FF at g_d = H⁻¹ y_d", arc_dahl(2.4), sine, 50_000, needs_dynamics=True),
         Row(T31, "PID + notch (baseline)", pid(50_000), sine, 50_000),
         Row(T31, "SMC + Dahl inverse (baseline)", smc_dahl, sine, 50_000),
         Row(T31, "SMC + linear inverse (baseline)", smc_linear, sine, 50_000),
@@ -200,6 +207,8 @@ def all_rows() -> list[Row]:
         Row(D9, "ARC", arc_span(9.0), Sine(9.0, 100.0), 10_000, start_v=-2.0, anchor_offset_um=1.5),
         Row(S10, "ARC + Dahl FF", arc_dahl(10.0), Sine(10.0, 100.0), 50_000, (None, None, 16.0),
             start_v=-2.0, anchor_offset_um=1.5),
+        Row(S10, "ARC + Dahl FF at g_d = H⁻¹ y_d", arc_dahl(10.0), Sine(10.0, 100.0), 50_000, (None, None, 16.0),
+            start_v=-2.0, anchor_offset_um=1.5, needs_dynamics=True),
         Row(S10, "ARC", arc_span(10.0), Sine(10.0, 100.0), 50_000, start_v=-2.0, anchor_offset_um=1.5),
         Row(S10, "SMC + Dahl inverse (baseline)", smc_dahl, Sine(10.0, 100.0), 50_000,
             start_v=-2.0, anchor_offset_um=1.5),
@@ -240,6 +249,18 @@ def identify_model(opts: BenchOptions, rate_hz: int = 1000) -> DahlParams:
 # The twin runs in this process in lockstep: its watchdog only guards against a stalled host, and
 # a busy shared machine can stall this one for a second. A bench keeps the configured one.
 BENCH_BRIDGE = {"watchdog_s": 10.0}
+
+
+def identify_step(opts: BenchOptions, rate_hz: int = 50_000) -> Any:
+    """§3.2.2's 2 V step from the initialised state at 0 V, fitted (``identification.dynamics``)."""
+    from piezo_hil.identification.dynamics import step_response
+
+    b = initialised_bridge(opts, rate_hz, 0.0)
+    try:
+        fit, _, _ = step_response(b, rate_hz=rate_hz)
+    finally:
+        b.close()
+    return fit
 
 
 def initialised_bridge(opts: BenchOptions, rate_hz: int, start_v: float) -> Any:
@@ -307,6 +328,7 @@ def run_bench(opts: BenchOptions = BenchOptions(), rows: list[Row] | None = None
     if progress:
         progress("identifying the model", 0, len(rows) + 1)
     params = identify_model(opts)
+    step_fit = identify_step(opts) if any(r.needs_dynamics for r in rows) else None
     held: dict[tuple[int, float], Any] = {}
     out: list[RowResult] = []
     for i, r in enumerate(rows):
@@ -315,6 +337,7 @@ def run_bench(opts: BenchOptions = BenchOptions(), rows: list[Row] | None = None
         if progress:
             progress(f"{r.case} | {r.controller}", i + 1, len(rows) + 1)
         key = (r.rate_hz, r.start_v)
+        make = functools.partial(r.make, step_fit=step_fit) if r.needs_dynamics else r.make
         t0 = time.perf_counter()
         rr = RowResult(r)
         try:
@@ -322,13 +345,13 @@ def run_bench(opts: BenchOptions = BenchOptions(), rows: list[Row] | None = None
                 held[key] = initialised_bridge(opts, *key)
             b = copy.deepcopy(held[key])
             try:
-                res = track(b, r.make(params), r.traj, rate_hz=r.rate_hz, periods=r.periods or opts.periods,
+                res = track(b, make(params), r.traj, rate_hz=r.rate_hz, periods=r.periods or opts.periods,
                             initialise=None, start=None, held_v=r.start_v, anchor_offset_um=r.anchor_offset_um,
                             bridge_opts=BENCH_BRIDGE)
             finally:
                 b.close()
             rr.measured, rr.true = res.metrics.get("measured"), res.metrics.get("true")
-            rr.cost_us = controller_cost_us(r.make, params, res, r.rate_hz, opts.cost_ticks)
+            rr.cost_us = controller_cost_us(make, params, res, r.rate_hz, opts.cost_ticks)
         except Exception as exc:  # noqa: BLE001 - a failing row is reported, the others still run
             rr.error = f"{type(exc).__name__}: {exc}"
         rr.wall_s = time.perf_counter() - t0
