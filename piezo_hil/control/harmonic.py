@@ -25,24 +25,24 @@ def _check_harmonics(harmonics: Sequence[int]) -> tuple[int, ...]:
     return hs
 
 
-class TimeHarmonics:
-    """cos(n ω t), sin(n ω t) for the configured n (default 1, 3, 5; §4.5.1).
+class _Harmonics:
+    """cos(n φ), sin(n φ) for the configured n, with a phase φ that a subclass advances.
 
-    Time starts at 0 on ``reset`` and advances by dt on every call; the phase is
-    kept wrapped to [0, 2π) so that long runs keep full precision.
+    φ starts at 0 on ``reset`` and is kept wrapped to [0, 2π) so that long runs keep full
+    precision. ``values`` returns this tick's basis, then advances φ by ``_dphase``.
     """
 
-    def __init__(self, freq_hz: float, harmonics: Sequence[int] = (1, 3, 5)) -> None:
-        if not freq_hz > 0.0:
-            raise ConfigError(f"TimeHarmonics: freq_hz={freq_hz} must be > 0")
-        self.freq_hz = float(freq_hz)
+    names: tuple[str, ...]
+
+    def __init__(self, harmonics: Sequence[int]) -> None:
         self.harmonics = _check_harmonics(harmonics)
-        self.names: tuple[str, ...] = tuple(f"{ab}{n}" for n in self.harmonics for ab in ("A", "B"))
-        self._w = TWO_PI * self.freq_hz
         self._phase = 0.0
 
     def reset(self) -> None:
         self._phase = 0.0
+
+    def _dphase(self, yd_dot_um_s: float, dt_s: float) -> float:
+        raise NotImplementedError
 
     def values(self, yd_um: float, yd_dot_um_s: float, dt_s: float) -> list[float]:
         ph = self._phase
@@ -51,14 +51,29 @@ class TimeHarmonics:
             a = n * ph
             out.append(math.cos(a))
             out.append(math.sin(a))
-        ph += self._w * dt_s
+        ph += self._dphase(yd_dot_um_s, dt_s)
         if ph >= TWO_PI:
             ph -= TWO_PI
         self._phase = ph
         return out
 
 
-class DisplacementHarmonics:
+class TimeHarmonics(_Harmonics):
+    """cos(n ω t), sin(n ω t) for the configured n (default 1, 3, 5; §4.5.1); t from ``reset``."""
+
+    def __init__(self, freq_hz: float, harmonics: Sequence[int] = (1, 3, 5)) -> None:
+        if not freq_hz > 0.0:
+            raise ConfigError(f"TimeHarmonics: freq_hz={freq_hz} must be > 0")
+        super().__init__(harmonics)
+        self.freq_hz = float(freq_hz)
+        self.names = tuple(f"{ab}{n}" for n in self.harmonics for ab in ("A", "B"))
+        self._w = TWO_PI * self.freq_hz
+
+    def _dphase(self, yd_dot_um_s: float, dt_s: float) -> float:
+        return self._w * dt_s                          # t += dt
+
+
+class DisplacementHarmonics(_Harmonics):
     """cos(n ω_s s), sin(n ω_s s) with s(t) = ∫|ẏd| dt the absolute displacement (§4.6).
 
     ``period_um`` is the period in s: one cycle of a periodic trajectory of span L
@@ -68,27 +83,13 @@ class DisplacementHarmonics:
     def __init__(self, period_um: float, harmonics: Sequence[int] = (1,)) -> None:
         if not period_um > 0.0:
             raise ConfigError(f"DisplacementHarmonics: period_um={period_um} must be > 0")
+        super().__init__(harmonics)
         self.period_um = float(period_um)
-        self.harmonics = _check_harmonics(harmonics)
-        self.names: tuple[str, ...] = tuple(f"{ab}s{n}" for n in self.harmonics for ab in ("A", "B"))
+        self.names = tuple(f"{ab}s{n}" for n in self.harmonics for ab in ("A", "B"))
         self._ws = TWO_PI / self.period_um
-        self._phase = 0.0
 
-    def reset(self) -> None:
-        self._phase = 0.0
-
-    def values(self, yd_um: float, yd_dot_um_s: float, dt_s: float) -> list[float]:
-        ph = self._phase
-        out: list[float] = []
-        for n in self.harmonics:
-            a = n * ph
-            out.append(math.cos(a))
-            out.append(math.sin(a))
-        ph += self._ws * abs(yd_dot_um_s) * dt_s   # s += |ẏd| dt  (eq. 4.25)
-        if ph >= TWO_PI:
-            ph -= TWO_PI
-        self._phase = ph
-        return out
+    def _dphase(self, yd_dot_um_s: float, dt_s: float) -> float:
+        return self._ws * abs(yd_dot_um_s) * dt_s      # s += |ẏd| dt  (eq. 4.25)
 
 
 def time_harmonic_config(harmonics: Sequence[int] = (1, 3, 5), **changes: object) -> ARCConfig:
