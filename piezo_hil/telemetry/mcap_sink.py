@@ -104,10 +104,10 @@ class McapSink:
         out_dir: str | Path = ".",
         *,
         path: str | Path | None = None,
-        chunk_size: int = 1 << 20,
+        chunk_size: int = 4 << 20,
         compression: str = "lz4",
         flush_s: float = 1.0,
-        json_rate_hz: float = 250.0,
+        json_rate_hz: float = 100.0,
     ) -> None:
         comp = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}
         if compression not in comp:
@@ -207,7 +207,8 @@ class McapSink:
             self._clock.dt_s = float(np.median(d)) if d.size else 0.0
         run_t = self._clock.map(rows[:, 0])  # log times never go back, even if t_s restarts
         t_ns = self._time_ns(float(run_t[0]))
-        w.add_message(self._ch_samples, t_ns, self._layout.encode_block(block.first_index, rows), t_ns, self._seq)
+        w.add_message(self._ch_samples, t_ns, self._layout.encode_block_view(block.first_index, rows), t_ns,  # type: ignore[arg-type]
+                      self._seq)
         self._seq += 1
         self._t_last_s = float(rows[-1, 0])
         if self._ch_dec is not None:

@@ -1,32 +1,39 @@
 """One publisher per process: procedures record runs, sinks drain them off the control loop.
 
-The control loop calls :meth:`Recorder.sample` once per tick. That call only appends one tuple
-to a Python list; every ``batch_size`` samples (or ``flush_interval_s`` of run time) the list is
-handed, as one batch, to each sink's bounded queue. A worker thread per sink converts batches to
-numpy blocks and writes them. The loop never takes a lock and never waits for a sink: when a
-sink's queue already holds ``queue_samples`` samples, the batch is dropped *for that sink only*,
+The control loop calls :meth:`Recorder.sample` once per tick. That call packs the tick's values
+as float64 straight into a preallocated block (one ``struct.pack_into``: no per-sample object
+survives the call, and nothing is left to convert later). Every ``batch_size`` samples (or
+``flush_interval_s`` of run time) the filled part of the block is handed over, as one read-only
+numpy view, to each sink's bounded queue; a worker thread per sink, asleep in a blocking queue
+until then, writes it. The loop never takes a lock and never waits for a sink: when a sink's
+queue already holds ``queue_samples`` samples, the batch is dropped *for that sink only*,
 counted, and the sink is told about the gap so it can write the loss into its recording.
 :meth:`Recorder.close` waits for the sinks to drain and returns a :class:`RunSummary` with the
 loss per sink.
 
 With ``Publisher(..., process=True)`` the sink workers run in a host process instead
-(``python -m piezo_hil.telemetry._host``): each batch goes as float64 rows into a non-blocking pipe, so
-the sinks' work never competes with the loop for the interpreter lock.
+(``python -m piezo_hil.telemetry._host``): the blocks the loop packs into are slots of a ring in
+shared memory, and each hand-over is a 25-byte frame (index, count, ring position) on a
+non-blocking pipe. The host copies the rows out and marks the slot free; when the ring is full
+the loop packs into a scratch block and the samples count as lost. The sinks' work then never
+competes with the loop for the interpreter lock, and the loop's cost is the pack alone.
 """
 
 from __future__ import annotations
 
 import fcntl
 import functools
-import itertools
 import math
+import mmap
 import os
 import pickle
 import platform
+import queue
 import select
 import struct
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 import uuid
@@ -42,6 +49,9 @@ from piezo_hil.errors import ConfigError, DataError, LifecycleError
 from piezo_hil.telemetry.schema import CORE_FIELDS, SampleLayout
 
 _NAN = math.nan
+_BUFFER_ROWS = 1 << 14  # rows per preallocated block in thread mode (≈2 MB at 15 fields)
+_F64 = struct.Struct("<d")
+_U64 = struct.Struct("<Q")
 
 
 # --- what sinks receive ---------------------------------------------------------------------
@@ -116,24 +126,28 @@ class Sink(Protocol):
     def path(self) -> str | None: ...
 
 
+
+
 # --- the worker that drives one sink --------------------------------------------------------
 @dataclass
 class _Batch:
     first_index: int
     n: int
-    rows: list[tuple[float, ...]] | np.ndarray
-    array: np.ndarray | None = None  # the rows converted once, shared by every sink's worker
+    rows: np.ndarray  # (n, width) float64, read only, shared by every sink's worker
 
 
 class _SinkWorker:
-    """A bounded queue and a thread that feeds one sink. Counters are single-writer."""
+    """A bounded queue and a thread that feeds one sink. Counters are single-writer.
+
+    The thread sleeps in ``SimpleQueue.get`` (the interpreter lock released) until the loop
+    hands something over, so an idle sink costs the loop nothing.
+    """
 
     def __init__(self, sink: Sink, info: RunInfo, queue_samples: int, poll_s: float) -> None:
         self.sink = sink
         self.info = info
         self.capacity = queue_samples
-        self.poll_s = poll_s
-        self.q: deque[Any] = deque()
+        self.q: queue.SimpleQueue[Any] = queue.SimpleQueue()
         self.pushed = 0  # samples queued (written by the producer only)
         self.consumed = 0  # samples taken (written by the worker only)
         self.dropped = 0  # samples refused at this queue (producer only)
@@ -141,9 +155,6 @@ class _SinkWorker:
         self.failed_lost = 0  # samples not written because the sink raised (worker only)
         self.expected = 0  # next sample index the sink should see (worker only)
         self.error: str | None = None
-        self.idle = threading.Event()
-        self._stop = False
-        self._width = info.layout.width
         self.thread = threading.Thread(target=self._run, name=f"telemetry-{sink.name}", daemon=True)
 
     # producer side (the control loop's thread)
@@ -152,25 +163,17 @@ class _SinkWorker:
             self.dropped += batch.n
             return
         self.pushed += batch.n
-        self.q.append(batch)
+        self.q.put(batch)
 
     def offer_item(self, item: Any) -> None:
-        self.q.append(item)
+        self.q.put(item)
 
     # worker side
     def _run(self) -> None:
         self._call(self.sink.open_run, self.info)
-        q = self.q
+        get = self.q.get
         while True:
-            try:
-                item = q.popleft()
-            except IndexError:
-                self.idle.set()
-                if self._stop:
-                    return
-                time.sleep(self.poll_s)
-                continue
-            self.idle.clear()
+            item = get()
             if isinstance(item, _Batch):
                 self._block(item)
             elif isinstance(item, Event):
@@ -180,7 +183,7 @@ class _SinkWorker:
                 item.done.set()
             elif isinstance(item, RunSummary):
                 self._call(self.sink.close_run, item)
-                self._stop = True
+                return
 
     def _note_gap(self, first_index: int, reason: str) -> None:
         if first_index > self.expected:
@@ -189,21 +192,13 @@ class _SinkWorker:
             self.expected = first_index
 
     def _block(self, b: _Batch) -> None:
-        rows = b.array
-        if rows is None:
-            if isinstance(b.rows, np.ndarray):
-                rows = b.rows
-            else:
-                rows = np.fromiter(itertools.chain.from_iterable(b.rows), np.float64, b.n * self._width)
-            rows.flags.writeable = False  # shared by every sink: read only
-            b.array = rows
         self.consumed += b.n
         self._note_gap(b.first_index, "queue full")
         self.expected = b.first_index + b.n
         if self.error is not None:
             self.failed_lost += b.n
             return
-        if not self._call(self.sink.write_block, SampleBlock(b.first_index, rows.reshape(b.n, self._width))):
+        if not self._call(self.sink.write_block, SampleBlock(b.first_index, b.rows)):
             self.failed_lost += b.n
 
     def _call(self, fn: Any, *args: Any) -> bool:
@@ -268,6 +263,49 @@ def _start_workers(sinks: Sequence[Sink], info: RunInfo, queue_samples: int, pol
     return workers
 
 
+# --- where the loop packs its samples -------------------------------------------------------
+class _Store(Protocol):
+    """Where a recorder packs rows: ``claim`` a writable region, ``commit`` its filled part."""
+
+    def claim(self, rows: int) -> tuple[Any, int, int]: ...
+    def commit(self, first_index: int, buf: Any, start: int, n: int) -> None: ...
+    def commit_array(self, first_index: int, rows: np.ndarray) -> None: ...
+    def offer_item(self, item: Any) -> None: ...
+
+
+class _LocalBlocks:
+    """Thread mode: rows are packed into bytearrays of ``rows_per_buffer`` rows; each committed
+    part goes to every worker as a read-only numpy view (no copy). A buffer is never written
+    twice: when it is full a new one is allocated, and the old one lives as long as its views."""
+
+    def __init__(self, workers: Sequence[_SinkWorker], width: int, rows_per_buffer: int) -> None:
+        self._workers = list(workers)
+        self._width = width
+        self._rb = width * 8
+        self._cap = rows_per_buffer * self._rb
+        self._buf = bytearray(self._cap)
+        self._pos = 0
+
+    def claim(self, rows: int) -> tuple[Any, int, int]:
+        if self._pos + self._rb > self._cap:
+            self._buf, self._pos = bytearray(self._cap), 0
+        return self._buf, self._pos, min(self._cap, self._pos + rows * self._rb)
+
+    def commit(self, first_index: int, buf: Any, start: int, n: int) -> None:
+        self._pos = start + n * self._rb
+        self.commit_array(first_index, np.frombuffer(buf, np.float64, n * self._width, start).reshape(n, self._width))
+
+    def commit_array(self, first_index: int, rows: np.ndarray) -> None:
+        rows.flags.writeable = False  # shared by every sink: read only
+        batch = _Batch(first_index, int(rows.shape[0]), rows)
+        for w in self._workers:
+            w.offer(batch)
+
+    def offer_item(self, item: Any) -> None:
+        for w in self._workers:
+            w.offer_item(item)
+
+
 # --- what procedures hold -------------------------------------------------------------------
 class Recorder:
     """One run being recorded. Get it from :meth:`Publisher.begin_run`."""
@@ -285,27 +323,22 @@ class Recorder:
     ) -> None:
         self.info = info
         self._layout = info.layout
-        self._nterms = len(info.layout.term_names)
         self._ntheta = len(info.layout.theta_names)
         self._batch_size = batch_size
         self._flush_interval_s = flush_interval_s
-        self._rows: list[tuple[float, ...]] = []
-        self._next_index = 0
-        self._t_next_box = [-math.inf]  # when the next time-based handoff is due (run time, s)
-        self.sample = self._make_sample()  # type: ignore[method-assign]
-        self._t_last = 0.0
         self._events = 0
         self._closed = False
         self._t0_wall = time.monotonic()
-        self._workers: list[Any]
+        self._store: _Store
         if host is not None:  # the sinks live in the host process
             host.begin(info)
-            self._workers = [host]
+            self._store = host
             self._finish = host.finish
         else:
             workers = _start_workers(sinks, info, queue_samples, poll_s)
-            self._workers = workers
+            self._store = _LocalBlocks(workers, info.layout.width, max(batch_size, _BUFFER_ROWS))
             self._finish = functools.partial(_finish_workers, workers, info)
+        self.sample = self._make_sample()  # type: ignore[method-assign]
 
     # -- the hot path --------------------------------------------------------------------------
     def sample(
@@ -324,46 +357,94 @@ class Recorder:
         self.sample(t_s, u_v, y_um, y_true_um, yd_um, yd_dot_um_s, terms, theta, flags)
 
     def _make_sample(self) -> Any:
-        """The per-tick path: one tuple appended to a list; everything it needs is a local.
+        """The per-tick path: one ``pack_into`` of the values into the claimed block; all it needs is a local.
 
         It is made once per run, so a procedure may keep ``sample = rec.sample`` before the first
-        call. The first call checks ``terms`` and ``theta`` against the names and notes their
-        kinds (a mapping's values are taken; a numpy ``theta`` is copied with ``tolist()``, which
-        also gives plain floats); after :meth:`close` every call raises.
+        call. The first call checks ``terms`` and ``theta`` against the names and notes whether
+        ``terms`` is a mapping (its values are taken, in order); after :meth:`close` every call
+        raises. Values are copied as they are packed, so a controller may update its terms or
+        θ̂ in place. A value that is not a number, or a count of terms/θ̂ that changed, raises
+        ``DataError`` at that call and records nothing of it.
         """
-        rows = self._rows
-        append = rows.append
+        lay = self._layout
+        width = lay.width
+        rb = width * 8
+        pack = struct.Struct(f"<{width}d").pack_into
+        t_of = _F64.unpack_from
+        store = self._store
+        claim, commit = store.claim, store.commit
         limit = self._batch_size
-        t_next = self._t_next_box
-        handoff = self._handoff
+        interval = self._flush_interval_s
         nan = _NAN
+        buf, off, lim = claim(limit)
+        seg = off  # where the part not yet handed over starts
+        t_next = -math.inf  # when the next time-based hand-over is due (run time, s)
+        next_index = 0
+        t_last = 0.0
         state = 0  # 0: first call not seen, 1: recording, 2: closed
-        mapping = array = False
+        mapping = False
 
         def first(terms: Any, theta: Any) -> None:
-            nonlocal state, mapping, array
+            nonlocal state, mapping
             if self._closed:
                 state = 2
             if state == 2:
                 raise LifecycleError(f"run {self.info.name!r} is closed; begin a new run to record more")
             self._check_first(terms, theta)
-            mapping, array = isinstance(terms, Mapping), isinstance(theta, np.ndarray)
+            mapping = isinstance(terms, Mapping)
             state = 1
 
         def sample(t_s: float, u_v: float, y_um: float, y_true_um: float | None, yd_um: float,
                    yd_dot_um_s: float, terms: Any = (), theta: Any = (), flags: int = 0) -> None:
+            nonlocal off
             if state != 1:
                 first(terms, theta)
-            append((t_s, u_v, y_um, nan if y_true_um is None else y_true_um, yd_um, yd_dot_um_s, flags,
-                    *(terms.values() if mapping else terms), *(theta.tolist() if array else theta)))
-            if len(rows) >= limit or t_s >= t_next[0]:
+            try:
+                pack(buf, off, t_s, u_v, y_um, nan if y_true_um is None else y_true_um, yd_um, yd_dot_um_s, flags,
+                     *(terms.values() if mapping else terms), *theta)
+            except (struct.error, TypeError, ValueError) as exc:  # costs nothing until raised
+                raise self._bad_sample(exc, terms, theta) from None
+            off += rb
+            if off >= lim or t_s >= t_next:
                 handoff(t_s)
+
+        def handoff(t_s: float | None) -> None:
+            """Hand the packed part over; ``t_s`` (the latest time) restarts the flush clock."""
+            nonlocal buf, off, lim, seg, t_next, next_index, t_last
+            if t_s is not None:
+                t_next = t_s + interval
+            n = (off - seg) // rb
+            if n:
+                t_last = t_of(buf, off - rb)[0]
+                commit(next_index, buf, seg, n)
+                next_index += n
+            buf, off, lim = claim(limit)
+            seg = off
+
+        def take(n: int, t_end_s: float) -> int:
+            """Indices for ``n`` rows handed over by :meth:`block` (after a hand-over)."""
+            nonlocal next_index, t_last
+            first_index, next_index, t_last = next_index, next_index + n, t_end_s
+            return first_index
+
+        def reclaim() -> None:
+            """Claim a fresh region: the store's position moved past the one claimed."""
+            nonlocal buf, off, lim, seg
+            buf, off, lim = claim(limit)
+            seg = off
+
+        def latest_t() -> float:
+            return t_of(buf, off - rb)[0] if off > seg else t_last
+
+        def count() -> int:
+            return next_index + (off - seg) // rb
 
         def close() -> None:
             nonlocal state
             state = 2
 
-        self._close_sample = close
+        self._handoff, self._take, self._reclaim = handoff, take, reclaim
+        self._latest_t, self._count, self._close_sample = latest_t, count, close
         return sample
 
     def _check_first(self, terms: Any, theta: Any) -> None:
@@ -378,27 +459,19 @@ class Recorder:
         if len(theta) != self._ntheta:
             raise DataError(f"{len(theta)} theta values given, theta_names has {self._ntheta}")
 
-    def _handoff(self, t_s: float | None) -> None:
-        """Give the pending samples to the sinks; ``t_s`` (the latest time) restarts the flush clock."""
-        rows = self._rows.copy()  # the list itself stays: the fast path holds its append
-        self._rows.clear()
-        if t_s is not None:
-            self._t_next_box[0] = t_s + self._flush_interval_s
-        n = len(rows)
-        if n == 0:
-            return
-        self._t_last = rows[-1][0]
-        width = self._layout.width
-        if len(rows[0]) != width or len(rows[-1]) != width:
-            bad = rows[0] if len(rows[0]) != width else rows[-1]
-            raise DataError(
-                f"a sample has {len(bad)} values, the run's layout has {width} "
-                f"({len(CORE_FIELDS)} core + terms + theta): terms/theta changed length mid-run"
+    def _bad_sample(self, exc: Exception, terms: Any, theta: Any) -> DataError:
+        lay = self._layout
+        try:
+            nt, nth = len(terms), len(theta)
+        except TypeError:
+            nt = nth = -1
+        if (nt, nth) != (len(lay.term_names), len(lay.theta_names)):
+            return DataError(
+                f"a sample has {len(CORE_FIELDS)} + {nt} terms + {nth} theta values, the run's layout has "
+                f"{lay.width} ({len(CORE_FIELDS)} core + {len(lay.term_names)} terms + {len(lay.theta_names)} "
+                f"theta): terms/theta changed length mid-run"
             )
-        batch = _Batch(self._next_index, n, rows)
-        self._next_index += n
-        for w in self._workers:
-            w.offer(batch)
+        return DataError(f"a sample value is not a number ({exc}); the sample was not recorded")
 
     # -- open loop, events, close -----------------------------------------------------------------
     def block(
@@ -450,32 +523,29 @@ class Recorder:
                 if th.shape != (n, len(lay.theta_names)):
                     raise DataError(f"theta block has shape {th.shape}, expected ({n}, {len(lay.theta_names)})")
                 mat[:, base2 : base2 + th.shape[1]] = th
+        if n == 0:
+            return
         self._handoff(None)  # keep order: pending samples first
-        mat.flags.writeable = False
         step = self._batch_size
+        first_index = self._take(n, float(mat[-1, 0]))
         for i in range(0, n, step):  # the array goes as it is: no per-sample Python objects
-            part = mat[i : i + step]
-            batch = _Batch(self._next_index, part.shape[0], part, part)
-            self._next_index += batch.n
-            self._t_last = float(part[-1, 0])
-            for w in self._workers:
-                w.offer(batch)
+            self._store.commit_array(first_index + i, mat[i : i + step])
+        self._reclaim()
 
     def event(self, kind: str, message: str, **fields: Any) -> None:
         """Record an event at the time of the latest sample (or ``t_s=`` given as a field)."""
         if self._closed:
             raise LifecycleError(f"run {self.info.name!r} is closed; cannot record event {kind!r}")
-        t_s = float(fields.pop("t_s", self._rows[-1][0] if self._rows else self._t_last))
+        t_s = float(fields.pop("t_s", self._latest_t()))
         self._handoff(None)
         ev = Event(t_s=t_s, kind=str(kind), message=str(message), fields=fields)
         self._events += 1
-        for w in self._workers:
-            w.offer_item(ev)
+        self._store.offer_item(ev)
 
     @property
     def samples(self) -> int:
         """Samples recorded so far (handed off or pending)."""
-        return self._next_index + len(self._rows)
+        return self._count()
 
     def close(self, timeout_s: float = 120.0) -> RunSummary:
         """Drain every sink, write the summary into the recordings, stop the workers."""
@@ -484,7 +554,7 @@ class Recorder:
         self._handoff(None)
         self._closed = True
         self._close_sample()
-        return self._finish(self._next_index, self._events, time.monotonic() - self._t0_wall, timeout_s)
+        return self._finish(self._count(), self._events, time.monotonic() - self._t0_wall, timeout_s)
 
     def __enter__(self) -> Recorder:
         return self
@@ -535,8 +605,8 @@ class Publisher:
         self,
         sinks: Sequence[SinkFactory] = (),
         *,
-        batch_size: int = 1024,
-        flush_interval_s: float = 0.05,
+        batch_size: int = 8192,
+        flush_interval_s: float = 0.1,
         queue_samples: int = 1 << 20,
         poll_s: float = 0.005,
         process: bool = False,
@@ -597,11 +667,17 @@ class Publisher:
 
 
 # --- sinks in their own process -------------------------------------------------------------
+# Samples travel through a ring in shared memory (a file in /dev/shm, unlinked once both sides
+# have mapped it): a 64-byte header whose first uint64 is the ring position up to which the host
+# has copied rows out (written by the host only), then ``size`` bytes of rows. Positions are
+# virtual (they only grow; the byte is at position % size); a slot never wraps around the end.
 # Frames on the data pipe: uint32 length, one kind byte, payload.
-#   b"N": <QI first_index, n> + n rows of float64
-#   b"P": a pickled control object: first (factories, queue_samples, poll_s), then
-#         ("begin", RunInfo), Event, ("close", samples, events, duration_s, timeout_s), ("quit",)
-_F_ROWS, _F_PICKLE = b"N", b"P"
+#   b"R": <QIQ first_index, n, ring position> : n rows of the current run at that position
+#   b"P": a pickled control object: first (factories, queue_samples, poll_s, ring path, ring size),
+#         then ("begin", RunInfo), Event, ("close", samples, events, duration_s, timeout_s), ("quit",)
+_F_RING, _F_PICKLE = b"R", b"P"
+_RING_REF = struct.Struct("<QIQ")
+_RING_HDR = 64
 _F_SETPIPE_SZ = 1031  # fcntl command (Linux)
 
 
@@ -609,11 +685,35 @@ def _frame(kind: bytes, payload: bytes) -> bytes:
     return struct.pack("<I", len(payload)) + kind + payload
 
 
-class _HostLink:
-    """The loop side of a sink-host process: frames written without blocking, bounded in bytes.
+def _ring_file(size: int) -> tuple[str, mmap.mmap]:
+    """A new shared-memory file of ``_RING_HDR + size`` bytes, its space reserved, and its mapping."""
+    dirs = [d for d in ("/dev/shm",) if os.path.isdir(d)] + [tempfile.gettempdir()]
+    last: OSError | None = None
+    for d in dirs:
+        path = os.path.join(d, f"piezo-hil-telemetry-{os.getpid()}-{uuid.uuid4().hex[:12]}")
+        try:
+            fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_EXCL, 0o600)
+        except OSError as exc:
+            last = exc
+            continue
+        try:
+            os.posix_fallocate(fd, 0, _RING_HDR + size)  # no SIGBUS later on a full tmpfs
+            return path, mmap.mmap(fd, _RING_HDR + size)
+        except OSError as exc:
+            last = exc
+            os.unlink(path)
+        finally:
+            os.close(fd)
+    raise LifecycleError(f"no shared memory for the telemetry ring ({size} bytes): {last}")
 
-    Batches that do not fit in ``queue_bytes`` are dropped (the host's sinks see the gap and
-    count and record it); control frames and events are always kept.
+
+class _HostLink:
+    """The loop side of a sink-host process: a ring of rows in shared memory, bounded in bytes,
+    and frames written without blocking.
+
+    Rows that do not fit in the ring (``queue_bytes``) are packed into a scratch block and not
+    handed over (the host's sinks see the gap, count it and record it); control frames and
+    events are always kept.
     """
 
     def __init__(self, factories: Sequence[SinkFactory], queue_samples: int, poll_s: float, queue_bytes: int) -> None:
@@ -623,31 +723,39 @@ class _HostLink:
             raise ConfigError(
                 f"process=True needs picklable sink factories (e.g. functools.partial(McapSink, dir)): {exc}"
             ) from exc
+        self._size = max(int(queue_bytes) // 8 * 8, 1 << 16)
+        ring_path, self._mm = _ring_file(self._size)
+        self._v = 0  # ring position of the next slot (virtual)
+        self._claim_v = -1  # position of the claimed slot; -1: the claim is the scratch block
+        self._scratch = bytearray(0)
+        self._rb = 8
+        self._seg_rows = 1
         env = {**os.environ, "PYTHONPATH": os.pathsep.join(p for p in sys.path if p)}
-        self.proc = subprocess.Popen(
-            [sys.executable, "-m", "piezo_hil.telemetry._host"],
-            stdin=subprocess.PIPE,
-            stdout=subprocess.PIPE,
-            env=env,
-            bufsize=0,
-        )
-        assert self.proc.stdin is not None and self.proc.stdout is not None
-        self._fd = self.proc.stdin.fileno()
-        self._back_fd = self.proc.stdout.fileno()
         try:
-            fcntl.fcntl(self._fd, _F_SETPIPE_SZ, 1 << 20)
-        except OSError:
-            pass
-        self._cap = queue_bytes
-        self._pending: deque[memoryview] = deque()
-        self._pending_bytes = 0
-        self.error: str | None = None
-        self.offer_item((blob, queue_samples, poll_s))
-        os.set_blocking(self._fd, False)
-        self._drain(10.0)
-        if self._recv(60.0) != "ready":
-            self.proc.kill()
-            raise LifecycleError(f"telemetry host process did not start: {self.error or 'no answer in 60 s'}")
+            self.proc = subprocess.Popen(
+                [sys.executable, "-m", "piezo_hil.telemetry._host"],
+                stdin=subprocess.PIPE,
+                stdout=subprocess.PIPE,
+                env=env,
+                bufsize=0,
+            )
+            assert self.proc.stdin is not None and self.proc.stdout is not None
+            self._fd = self.proc.stdin.fileno()
+            self._back_fd = self.proc.stdout.fileno()
+            try:
+                fcntl.fcntl(self._fd, _F_SETPIPE_SZ, 1 << 20)
+            except OSError:
+                pass
+            self._pending: deque[memoryview] = deque()
+            self.error: str | None = None
+            self.offer_item((blob, queue_samples, poll_s, ring_path, self._size))
+            os.set_blocking(self._fd, False)
+            self._drain(10.0)
+            if self._recv(60.0) != "ready":
+                self.proc.kill()
+                raise LifecycleError(f"telemetry host process did not start: {self.error or 'no answer in 60 s'}")
+        finally:
+            os.unlink(ring_path)  # both sides have mapped it (or the start failed): nothing to leak
 
     def _recv(self, timeout_s: float) -> Any:
         """One pickled reply from the host (None on timeout or if it died)."""
@@ -667,18 +775,41 @@ class _HostLink:
                 need = 4 + struct.unpack("<I", buf)[0]
         return pickle.loads(buf[4:])
 
-    # called from the loop's thread
-    def offer(self, batch: _Batch) -> None:
-        # one C pass over the rows. Pickling the list is ~20 % cheaper for plain floats but ~15x
-        # dearer when values are numpy scalars (a y_d taken from an array); marshal turns those
-        # into bytes. np.fromiter takes both at the same cost.
-        arr = batch.array
-        if arr is None:
-            arr = np.fromiter(itertools.chain.from_iterable(batch.rows), np.float64)
-        frame = _frame(_F_ROWS, struct.pack("<QI", batch.first_index, batch.n) + arr.tobytes())
-        if self._pending_bytes + len(frame) > self._cap:
-            return  # dropped: the host sees the index gap, counts and records it
-        self._push(frame)
+    # the store, called from the loop's thread
+    def claim(self, rows: int) -> tuple[Any, int, int]:
+        """A free slot of the ring for up to ``rows`` rows, or the scratch block if there is none."""
+        nb = min(rows, self._seg_rows) * self._rb
+        size = self._size
+        v = self._v
+        phys = v % size
+        if phys + nb > size:  # a slot never wraps: start it at the beginning of the next lap
+            v += size - phys
+            phys = 0
+        if self.error is None and v + nb - _U64.unpack_from(self._mm, 0)[0] <= size:
+            self._claim_v = v
+            return self._mm, _RING_HDR + phys, _RING_HDR + phys + nb
+        self._claim_v = -1
+        if len(self._scratch) < nb:
+            self._scratch = bytearray(nb)
+        return self._scratch, 0, nb
+
+    def commit(self, first_index: int, buf: Any, start: int, n: int) -> None:
+        v = self._claim_v
+        if v < 0:
+            return  # packed into the scratch block: lost, and the host sees the index gap
+        self._v = v + n * self._rb
+        self._push(_frame(_F_RING, _RING_REF.pack(first_index, n, v)))
+
+    def commit_array(self, first_index: int, rows: np.ndarray) -> None:
+        data = np.ascontiguousarray(rows, dtype=np.float64)
+        n, rb, i = int(data.shape[0]), self._rb, 0
+        while i < n:
+            buf, start, lim = self.claim(n - i)
+            k = (lim - start) // rb
+            if self._claim_v >= 0:
+                buf[start : start + k * rb] = memoryview(data[i : i + k]).cast("B")
+                self.commit(first_index + i, buf, start, k)
+            i += k
 
     def offer_item(self, item: Any) -> None:
         self._push(_frame(_F_PICKLE, pickle.dumps(item)))
@@ -687,7 +818,6 @@ class _HostLink:
         if self.error is not None:
             return
         self._pending.append(memoryview(frame))
-        self._pending_bytes += len(frame)
         self._pump()
 
     def _pump(self) -> None:
@@ -700,9 +830,7 @@ class _HostLink:
             except OSError as exc:
                 self.error = f"telemetry host process is gone ({exc})"
                 self._pending.clear()
-                self._pending_bytes = 0
                 return
-            self._pending_bytes -= k
             if k == len(mv):
                 self._pending.popleft()
             else:
@@ -718,6 +846,8 @@ class _HostLink:
     # run boundaries (not on the hot path)
     def begin(self, info: RunInfo) -> None:
         self._info = info
+        self._rb = info.layout.width * 8
+        self._seg_rows = max(1, self._size // (2 * self._rb))  # two slots at least fit in the ring
         self.offer_item(("begin", info))
 
     def finish(self, samples: int, events: int, duration_s: float, timeout_s: float) -> RunSummary:
@@ -742,6 +872,10 @@ class _HostLink:
         for f in (self.proc.stdin, self.proc.stdout):
             if f is not None:
                 f.close()
+        try:
+            self._mm.close()
+        except BufferError:  # a view is still alive somewhere: the mapping goes with it
+            pass
 
 
 def _host_main() -> None:
@@ -751,13 +885,15 @@ def _host_main() -> None:
     fd = 0
 
     def reply(obj: Any) -> None:
-        data = memoryview(struct.pack("<I", len(pickle.dumps(obj))) + pickle.dumps(obj))
+        blob = pickle.dumps(obj)
+        data = memoryview(struct.pack("<I", len(blob)) + blob)
         while data:
             data = data[os.write(back, data) :]
 
     factories: list[Any] = []
     queue_samples, poll_s = 1 << 20, 0.005
-    started = False
+    ring: mmap.mmap | None = None
+    size = 0
     buf = bytearray()
     workers: list[_SinkWorker] | None = None
     info: RunInfo | None = None
@@ -778,17 +914,22 @@ def _host_main() -> None:
             kind = buf[off + 4 : off + 5]
             payload = bytes(buf[off + 5 : off + 5 + n])
             off += 5 + n
-            if kind == _F_ROWS and workers is not None:
-                first, cnt = struct.unpack_from("<QI", payload)
-                arr = np.frombuffer(payload, np.float64, offset=12).reshape(cnt, width)
+            if kind == _F_RING and workers is not None and ring is not None:
+                first, cnt, v = _RING_REF.unpack(payload)
+                arr = np.frombuffer(ring, np.float64, cnt * width, _RING_HDR + v % size).reshape(cnt, width).copy()
+                _U64.pack_into(ring, 0, v + cnt * width * 8)  # the slot is free again
                 arr.flags.writeable = False
-                batch = _Batch(first, cnt, arr, arr)
+                batch = _Batch(first, cnt, arr)
             elif kind == _F_PICKLE:
                 obj = pickle.loads(payload)
-                if not started:
-                    blob, queue_samples, poll_s = obj
+                if ring is None:
+                    blob, queue_samples, poll_s, ring_path, size = obj
                     factories = pickle.loads(blob)
-                    started = True
+                    rfd = os.open(ring_path, os.O_RDWR)
+                    try:
+                        ring = mmap.mmap(rfd, _RING_HDR + size)
+                    finally:
+                        os.close(rfd)
                     reply("ready")
                 elif isinstance(obj, Event):
                     for w in workers or ():

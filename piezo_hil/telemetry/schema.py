@@ -109,17 +109,29 @@ class SampleLayout:
     # --- codec ----------------------------------------------------------------------------------
     def encode_block(self, first_index: int, rows: np.ndarray) -> bytes:
         """CDR bytes of a block; ``rows`` is (N, width) float64."""
+        return bytes(self.encode_block_view(first_index, rows))
+
+    def encode_block_view(self, first_index: int, rows: np.ndarray) -> memoryview:
+        """The CDR of :meth:`encode_block` as a view of one new buffer: two strided copies of
+        the rows (numpy copies without holding the interpreter lock), no joins or re-copies."""
         n = rows.shape[0]
         nf = self.width - 1
-        # each float64[] is: uint32 length, 4 pad bytes (align 8), n doubles -> (n + 1) doubles
-        mat = np.empty((nf, n + 1), dtype=np.float64)
-        mat.view(np.uint32)[:, 0] = n
-        mat.view(np.uint32)[:, 1] = 0
-        mat[:, 1:] = rows[:, self.float_row_index()].T
-        flags = np.empty(n + 1, dtype=np.uint32)
+        # header (12 bytes: encapsulation + uint64), then each float64[] as: uint32 length, 4 pad
+        # bytes (align 8), n doubles -> (n + 1) doubles; then uint32[] flags: length + n values
+        size = 12 + nf * 8 * (n + 1) + 4 * (n + 1)
+        out = np.empty(size + 4, dtype=np.uint8)[4:]  # the doubles at byte 12 land 8-aligned in memory
+        out[:4] = np.frombuffer(_CDR_LE_HEADER, np.uint8)
+        out[4:12] = np.frombuffer(struct.pack("<Q", first_index), np.uint8)
+        mat = out[12 : 12 + nf * 8 * (n + 1)].view(np.float64).reshape(nf, n + 1)
+        heads = mat.view(np.uint32)
+        heads[:, 0] = n
+        heads[:, 1] = 0
+        mat[:FLAGS_COL, 1:] = rows[:, :FLAGS_COL].T
+        mat[FLAGS_COL:, 1:] = rows[:, FLAGS_COL + 1 :].T
+        flags = out[12 + nf * 8 * (n + 1) :].view(np.uint32)
         flags[0] = n
         flags[1:] = rows[:, FLAGS_COL]
-        return b"".join((_CDR_LE_HEADER, struct.pack("<Q", first_index), mat.tobytes(), flags.tobytes()))
+        return memoryview(out)
 
     def decode_block(self, data: bytes | memoryview) -> tuple[int, dict[str, np.ndarray]]:
         """(first_index, {field: column}) from CDR bytes written by :meth:`encode_block`."""

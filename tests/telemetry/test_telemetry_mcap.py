@@ -101,8 +101,8 @@ def test_every_sample_reads_back_exactly(tmp_path: Path) -> None:
     assert run.run["software_version"] == piezo_hil.__version__
     assert run.summary == {**run.summary, "samples": 60_000, "lost": 0, "lost_by_sink": {"mcap": 0}}
     assert run.losses == []
-    # 250 Hz decimated JSON channel for Foxglove: every 200th sample
-    assert run.decimated_count == 60_000 // 200
+    # 100 Hz decimated JSON channel for Foxglove: every 500th sample
+    assert run.decimated_count == 60_000 // 500
 
 
 @pytest.mark.parametrize("compression", ["lz4", "zstd"])
@@ -134,8 +134,8 @@ def test_file_layout_is_chunked_compressed_indexed_with_schemas(tmp_path: Path, 
             assert set(body["timestamp"]) == {"sec", "nsec"}
             assert body["timestamp"]["sec"] * 10**9 + body["timestamp"]["nsec"] == msg.log_time
             assert json.loads(schema.data)["type"] == "object"
-        # the decimated samples carry the exact values (every 200th, from index 0), e and nulls for NaN
-        assert [b["index"] for b in dec] == list(range(0, 20_000, 200))
+        # the decimated samples carry the exact values (every 500th, from index 0), e and nulls for NaN
+        assert [b["index"] for b in dec] == list(range(0, 20_000, 500))
         for b in dec:
             i = b["index"]
             assert b["u_v"] == d["u_v"][i] and b["flags"] == d["flags"][i]
