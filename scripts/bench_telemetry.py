@@ -2,15 +2,19 @@
 """Telemetry cost and throughput, measured side by side in one process.
 
 1. Loop overhead: a realistic control tick (reference, plant, ARC-like controller with four
-   parameter estimates, about 10-20 µs of Python) run with recording off, with the
-   NullRecorder, with the MCAP sink, the Rerun sink (saving an .rrd) and both. Repetitions
-   are interleaved (off, mcap, rerun, both, off, ...) so that machine load hits all alike.
+   parameter estimates, about 16 µs of Python, the tick of the twin step + ARC) run with
+   recording off, with the NullRecorder, with a publisher without sinks (the hot path alone),
+   with the MCAP sink, the Rerun sink (saving an .rrd) and both, in threads and in a host
+   process. The loop calls ``rec.sample`` as ``procedures.track`` does (the controller's terms
+   as a tuple, θ̂ as a sequence). Repetitions are interleaved in shuffled order so that machine
+   load hits all alike; the load average is printed with each section.
 2. Sustained rate: the loop (lightest tick) paced at 50 kHz wall clock for a few seconds, both
    sinks on, 15 fields per sample: samples produced, lost, and the late-tick fraction; and an
    end-to-end rate: samples recorded as fast as possible, timed until every sink wrote them.
 3. Sink capacity: how many samples/s each sink's worker can write (blocks fed directly).
 
-Usage: PYTHONPATH=. python scripts/bench_telemetry.py [--ticks 100000] [--reps 3] [--paced-s 5]
+Usage: PYTHONPATH=. python scripts/bench_telemetry.py [--ticks 40000] [--reps 12] [--paced-s 5]
+       [--tick-us 16.5] [--sections overhead,sustained,capacity]
 Timings depend on the machine and its load; they are printed, never asserted.
 """
 
@@ -51,7 +55,7 @@ class Loop:
         self.inner = inner  # repeats of the controller arithmetic, to reach a realistic tick cost
         self.y = 0.0
         self.th = [self.TAU_S / self.GAIN, 1.0 / self.GAIN, 0.0, 0.0]
-        self.terms = dict.fromkeys(TERMS, 0.0)
+        self.terms: tuple[float, ...] = (0.0,) * len(TERMS)
         self.alpha = 1.0 - math.exp(-DT / self.TAU_S)
         self.noise = np.random.default_rng(0).normal(0.0, 0.003, 1 << 16).tolist()  # sensor noise, µm
 
@@ -73,8 +77,7 @@ class Loop:
             for k in range(4):  # θ̂ update with projection onto [-10, 10]
                 v = th[k] - 1e-3 * phi[k] * s * DT
                 th[k] = -10.0 if v < -10.0 else (10.0 if v > 10.0 else v)
-        terms = self.terms
-        terms["u_a"], terms["u_s1"], terms["u_s2"], terms["s"] = u_a, u_s1, u_s2, s
+        self.terms = (u_a, u_s1, u_s2, s)  # as a controller's term_values()
         self.y += self.alpha * (self.GAIN * u - self.y)  # exact discretisation of τ ẏ = g u − y
         return t, u, y, yd, yd_dot
 
@@ -82,9 +85,24 @@ class Loop:
 _CPU: list[float] = []  # CPU time of the loop's own thread in the last run_loop, s
 
 
+def _vcs() -> int:
+    """Voluntary context switches of the calling thread (Linux): each is a wait, e.g. for the GIL."""
+    try:
+        for line in open("/proc/thread-self/status"):
+            if line.startswith("voluntary_ctxt_switches"):
+                return int(line.split()[1])
+    except OSError:
+        pass
+    return 0
+
+
+_VCS: list[int] = [0]  # voluntary context switches of the loop's thread in the last run_loop
+
+
 def run_loop(loop: Loop, n: int, rec: Any, paced: bool = False) -> tuple[float, int]:
     """(seconds of loop time, late ticks). rec=None: recording off."""
     late = 0
+    v0 = _vcs()
     c0 = time.thread_time()
     t0 = time.perf_counter()
     if rec is None:
@@ -93,16 +111,16 @@ def run_loop(loop: Loop, n: int, rec: Any, paced: bool = False) -> tuple[float, 
             if paced:
                 late += _pace(t0, i)
     else:
-        sample = rec.sample
-        terms, th = loop.terms, loop.th
+        sample = rec.sample  # as procedures.track does
+        th = loop.th
         for i in range(n):
             t, u, y, yd, ydd = loop.tick(i)
-            rec.sample(t, u, y, y, yd, ydd, terms, th, 0)
+            sample(t, u, y, y, yd, ydd, loop.terms, th, 0)
             if paced:
                 late += _pace(t0, i)
-        del sample
     dt = time.perf_counter() - t0
     _CPU[:] = [time.thread_time() - c0]
+    _VCS[:] = [_vcs() - v0]
     return dt, late
 
 
@@ -139,7 +157,7 @@ def make_publisher(kind: str, tmp: Path) -> Any:
     mcap = functools.partial(McapSink, tmp)
     rrd = functools.partial(RerunSink, save=tmp / "bench.rrd")
     base, _, proc = kind.partition("/")
-    sinks = {"mcap": [mcap], "rerun": [rrd], "both": [mcap, rrd]}[base]
+    sinks = {"none": [], "mcap": [mcap], "rerun": [rrd], "both": [mcap, rrd]}[base]
     return Publisher(sinks, process=proc == "p")
 
 
@@ -148,15 +166,18 @@ def begin(pub: Publisher) -> Any:
 
 
 def overhead(ticks: int, reps: int, inner: int, tmp: Path) -> None:
-    modes = ["off", "null", "mcap", "rerun", "both", "mcap/p", "both/p"]
+    modes = ["off", "null", "none", "mcap", "rerun", "both", "mcap/p", "both/p"]
+    load0 = os.getloadavg()[0]
     res: dict[str, list[float]] = {m: [] for m in modes}
     cpu: dict[str, list[float]] = {m: [] for m in modes}
     lost: dict[str, int] = {m: 0 for m in modes}
     pubs = {m: make_publisher(m, tmp) for m in modes if m not in ("off", "null")}
     order_rng = random.Random(1)
     paired: dict[str, list[float]] = {m: [] for m in modes}
+    pcpaired: dict[str, list[float]] = {m: [] for m in modes}
     pcpu: dict[str, list[float]] = {m: [] for m in modes}  # CPU of the loop's process, run + close
     hcpu: dict[str, list[float]] = {m: [] for m in modes}  # CPU of the sink-host process
+    vcs: dict[str, list[float]] = {m: [] for m in modes}  # loop thread's waits per second
     for _ in range(reps):
         order = modes[:]
         order_rng.shuffle(order)  # no mode always runs right after another
@@ -174,25 +195,32 @@ def overhead(ticks: int, reps: int, inner: int, tmp: Path) -> None:
                 s = rec.close()
                 lost[m] += s.lost
             res[m].append(dt / ticks * 1e6)
+            vcs[m].append(_VCS[0] / dt)
             cpu[m].append(_CPU[0] / ticks * 1e6)
             pcpu[m].append((time.process_time() - p0) / ticks * 1e6)
             hcpu[m].append(((_proc_cpu(host.proc.pid) if host else 0.0) - h0) / ticks * 1e6)
         for m in modes:  # this rep's cost relative to this rep's recording-off run
             paired[m].append(res[m][-1] / res["off"][-1] - 1)
+            pcpaired[m].append(cpu[m][-1] / cpu["off"][-1] - 1)
     for pub in pubs.values():
         pub.close()
     base = statistics.median(res["off"])
     bmin = min(res["off"])
-    cbase = statistics.median(cpu["off"])
-    print(f"\n1. loop overhead ({ticks} ticks x {reps} reps in shuffled order). Wall clock µs/tick: median, best;")
-    print("   'paired': median over reps of (mode / recording off in the same rep) - 1; 'loop CPU': CPU time of")
-    print("   the loop's own thread per tick (median). mcap/rerun/both: sinks in threads; /p: in a host process.")
-    print(f"   {'mode':<8}{'median':>8}{'best':>8}{'overhead':>10}{'paired':>9}{'loop CPU':>10}{'overhead':>10}{'lost':>6}")
+    print(f"\n1. loop overhead ({ticks} ticks x {reps} reps in shuffled order; load average {load0:.2f} before,"
+          f" {os.getloadavg()[0]:.2f} after).")
+    print("   Wall clock µs/tick: median, best, best vs best off; 'paired': median over reps of (mode / recording")
+    print("   off in the same rep) - 1; 'loop CPU': CPU time of the loop's own thread per tick (median) and its")
+    print("   paired overhead; 'waits/s': the loop thread's voluntary context switches per second (GIL hand-overs).")
+    print("   none: a publisher without sinks (the hot path alone); mcap/rerun/both: sinks in threads; /p: in a")
+    print("   host process.")
+    print(f"   {'mode':<8}{'median':>8}{'best':>8}{'best+':>8}{'paired':>9}{'loop CPU':>10}{'paired':>9}"
+          f"{'waits/s':>9}{'lost':>6}")
     for m in modes:
         med, best, c = statistics.median(res[m]), min(res[m]), statistics.median(cpu[m])
         pr = statistics.median(paired[m]) * 100
-        print(f"   {m:<8}{med:>8.2f}{best:>8.2f}{(best / bmin - 1) * 100:>9.1f}%{pr:>8.1f}%"
-              f"{c:>10.2f}{(c / cbase - 1) * 100:>9.1f}%{lost[m]:>6}")
+        pc = statistics.median(pcpaired[m]) * 100
+        print(f"   {m:<8}{med:>8.2f}{best:>8.2f}{(best / bmin - 1) * 100:>7.1f}%{pr:>8.1f}%"
+              f"{c:>10.2f}{pc:>8.1f}%{statistics.median(vcs[m]):>9.0f}{lost[m]:>6}")
     pb = statistics.median(pcpu["off"])
     print("\n   CPU per tick (µs, median; load-robust): all threads of the loop's process over run + close,")
     print("   and the sink-host process. With sinks in threads their work shares the loop's interpreter lock.")
@@ -224,7 +252,7 @@ def end_to_end(tmp: Path, n: int = 500_000) -> None:
     """Samples of 15 fields produced as fast as possible, until every sink has written them."""
     print(f"\n   end to end: {n} samples x 15 fields recorded as fast as the loop can call rec.sample,")
     print("   timed until close() returns (every sample written by every sink)")
-    terms = dict.fromkeys(TERMS, 0.5)
+    terms = (0.5,) * len(TERMS)
     th = [1.0, 2.0, 3.0, 4.0]
     for kind in ("mcap", "both", "mcap/p", "both/p"):
         pub = make_publisher(kind, tmp)
@@ -258,30 +286,37 @@ def capacity(tmp: Path) -> None:
         sink.close_run(RunSummary("cap", "", n_blocks * bs, 0, 0, {}, {}, None, 0.0))
         dt = time.perf_counter() - t0
         print(f"   {name:<6}{n_blocks * bs / dt:>14,.0f} samples/s  ({n_blocks * bs / dt / FS:.1f}x the 50 kHz stream)")
-    # and the hot path alone
-    rec = begin(Publisher([]))
-    terms = dict.fromkeys(TERMS, 0.5)
+    # and the hot path alone: CPU time of the calling thread, best of 7 (robust to load)
     th = [1.0, 2.0, 3.0, 4.0]
-    m = 200_000
-    t0 = time.perf_counter()
-    for i in range(m):
-        rec.sample(i * DT, 1.0, 2.0, 3.0, 4.0, 5.0, terms, th, 0)
-    dt = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    for i in range(m):
-        pass
-    dt0 = time.perf_counter() - t0
-    rec.close()
-    print(f"   rec.sample alone (no sinks): {(dt - dt0) / m * 1e9:.0f} ns/call")
+    m = 100_000
+    for label, terms in (("terms as a tuple", (0.5,) * len(TERMS)), ("terms as a dict", dict.fromkeys(TERMS, 0.5))):
+        best = math.inf
+        for _ in range(7):
+            rec = begin(Publisher([]))
+            sample = rec.sample
+            c0 = time.thread_time()
+            for i in range(m):
+                sample(i * DT, 1.0, 2.0, 3.0, 4.0, 5.0, terms, th, 0)
+            dt = time.thread_time() - c0
+            c0 = time.thread_time()
+            for i in range(m):
+                i * DT
+            dt0 = time.thread_time() - c0
+            rec.close()
+            best = min(best, (dt - dt0) / m * 1e9)
+        print(f"   rec.sample alone (no sinks), {label}: {best:.0f} ns/call (CPU, best of 7)")
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--ticks", type=int, default=40_000)
     ap.add_argument("--reps", type=int, default=12)
-    ap.add_argument("--tick-us", type=float, default=15.0, help="target cost of the bare tick")
+    ap.add_argument("--tick-us", type=float, default=16.5, help="target CPU cost of the bare tick (twin step + ARC)")
     ap.add_argument("--paced-s", type=float, default=5.0)
+    ap.add_argument("--sections", default="overhead,sustained,capacity",
+                    help="comma-separated subset of overhead, sustained, capacity")
     a = ap.parse_args()
+    sections = set(a.sections.split(","))
     inner = calibrate(a.tick_us)
     with tempfile.TemporaryDirectory() as d:
         tmp = Path(d)
@@ -290,10 +325,13 @@ def main() -> None:
         print(f"bench_telemetry: tick = {inner} controller passes, {cpu_us:.1f} µs CPU, {loop_us:.1f} µs wall bare"
               f" (target {a.tick_us} µs CPU);"
               f" {os.cpu_count()} cores, load {os.getloadavg()[0]:.2f}")
-        overhead(a.ticks, a.reps, inner, tmp)
-        sustained(a.paced_s, 1, tmp)  # the lightest tick, so that the loop itself can keep 50 kHz
-        end_to_end(tmp)
-        capacity(tmp)
+        if "overhead" in sections:
+            overhead(a.ticks, a.reps, inner, tmp)
+        if "sustained" in sections:
+            sustained(a.paced_s, 1, tmp)  # the lightest tick, so that the loop itself can keep 50 kHz
+            end_to_end(tmp)
+        if "capacity" in sections:
+            capacity(tmp)
 
 
 if __name__ == "__main__":

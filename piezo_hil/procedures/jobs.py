@@ -17,13 +17,13 @@ procedures of this package, reports progress, honours a stop at every chunk or e
 * ``ctx.state`` says whether the stage is initialised and holds the identified model; the model
   is also saved to ``identify.model_file`` and later runs load it from there.
 
-Open-loop recordings are decimated to at most ``OPEN_LOOP_RECORD_HZ`` (an initialisation at
-50 kHz is 11 million samples); closed-loop tracking is recorded every tick.
+Every sample the bridge streams is recorded: the open-loop steps hand each chunk to the
+recorder as one block (``rec.block``), tracking records every tick. Only the Rerun viewer may
+be sent fewer points; the MCAP file holds the whole stream.
 """
 
 from __future__ import annotations
 
-import math
 from dataclasses import asdict
 from pathlib import Path
 from typing import Any
@@ -38,7 +38,6 @@ from piezo_hil.models.dahl import DahlParams, load_model, save_model
 from ._session import OpenLoopSession, through
 from .initialise import InitConfig, run_initialisation
 
-OPEN_LOOP_RECORD_HZ = 2_000.0
 CHUNK_SAMPLES = 1 << 13           # per stream() call: stop and progress are checked in between
 
 
@@ -61,33 +60,6 @@ def init_config(cfg: Config, rate_hz: int) -> InitConfig:
     i = cfg.init
     return InitConfig(bottom_v=i.bottom_v, top_v=i.top_v, rate_v_per_s=i.rate_v_per_s, hold_s=i.hold_s,
                       sample_rate_hz=int(rate_hz))
-
-
-class Decimated:
-    """Passes every n-th sample of open-loop blocks on to the recorder (events unchanged)."""
-
-    def __init__(self, rec: Any, rate_hz: float, max_hz: float = OPEN_LOOP_RECORD_HZ) -> None:
-        self.rec = rec
-        self.n = max(1, int(math.ceil(rate_hz / max_hz)))
-        self._phase = 0
-
-    def block(self, t_s: Any, u_v: Any, y_um: Any, y_true_um: Any = None, *args: Any, **kwargs: Any) -> None:
-        n = self.n
-        if n == 1:
-            self.rec.block(t_s, u_v, y_um, y_true_um, *args, **kwargs)
-            return
-        sl = slice(self._phase, None, n)
-        t = np.asarray(t_s)[sl]
-        self._phase = (self._phase - len(t_s)) % n
-        if t.size:
-            self.rec.block(t, np.asarray(u_v)[sl], np.asarray(y_um)[sl],
-                           None if y_true_um is None else np.asarray(y_true_um)[sl])
-
-    def sample(self, *args: Any, **kwargs: Any) -> None:
-        self.rec.sample(*args, **kwargs)
-
-    def event(self, kind: str, message: str, **fields: Any) -> None:
-        self.rec.event(kind, message, **fields)
 
 
 class StepProgress:
@@ -131,7 +103,7 @@ def bridge_opts(cfg: Config) -> dict[str, Any]:
 def _session(ctx: JobContext, rate: int, hold_v: float, held: float | None, prefix: str = "") -> OpenLoopSession:
     s = ctx.config.stage
     return OpenLoopSession(ctx.bridge, rate_hz=rate, u_min_v=s.u_min_v, u_max_v=s.u_max_v, hold_v=hold_v,
-                           rec=Decimated(ctx.rec, rate), progress=StepProgress(ctx, prefix),
+                           rec=ctx.rec, progress=StepProgress(ctx, prefix),
                            chunk_s=CHUNK_SAMPLES / rate, held_v=held, bridge_opts=bridge_opts(ctx.config))
 
 
@@ -256,7 +228,7 @@ def validate_job(ctx: JobContext) -> dict[str, Any]:
                           top_v=cfg.identify.loop_top_v, init=init_config(cfg, rate))
     names = tuple(ctx.args["experiments"]) if ctx.args.get("experiments") else None
     ctx.state.invalidate("validation played minor loops")
-    res = validate(b, params, vc, names=names, rec=Decimated(ctx.rec, rate), progress=StepProgress(ctx))
+    res = validate(b, params, vc, names=names, rec=ctx.rec, progress=StepProgress(ctx))
     out: dict[str, Any] = {}
     for name, r in res.items():
         out[f"{name}_before_pct"] = r.before_pct
@@ -277,7 +249,7 @@ def feedforward_job(ctx: JobContext) -> dict[str, Any]:
     fc = FeedforwardConfig(span_um=f.span_um, speeds_um_s=tuple(f.speeds_um_s), ramps=f.ramps,
                            init=init_config(cfg, rate))
     ctx.state.invalidate("feedforward moved the stage")
-    res = feedforward(b, params, fc, with_init=(True,), rec=Decimated(ctx.rec, rate), progress=StepProgress(ctx))
+    res = feedforward(b, params, fc, with_init=(True,), rec=ctx.rec, progress=StepProgress(ctx))
     return {f"{r.speed_um_s:g}um_s_max_error_um": r.max_error_um for r in res}
 
 
@@ -321,7 +293,7 @@ def track_job(ctx: JobContext) -> dict[str, Any]:
     s = cfg.stage
     res = track(b, ctrl, traj, rate_hz=rate, duration_s=tracking_duration_s(cfg, traj), initialise=init,
                 u_min_v=s.u_min_v, u_max_v=s.u_max_v, anchor=True, anchor_offset_um=cfg.trajectory.offset_um,
-                rec=Decimated(ctx.rec, rate), start=start, held_v=held, progress=StepProgress(ctx, "lead-in: "), hook=hook,
+                rec=ctx.rec, start=start, held_v=held, progress=StepProgress(ctx, "lead-in: "), hook=hook,
                 bridge_opts=bridge_opts(cfg))
     ctx.progress.update(float(n_total[0]))
     theta = getattr(ctrl, "theta", ())
@@ -482,5 +454,5 @@ def register_all(reg: Any) -> None:
 
 __all__ = ["init_job", "identify_job", "validate_job", "feedforward_job", "track_job", "report_job",
            "replay_job", "twin_inspect_job", "twin_serve_job", "register_all", "open_loop_rate_hz",
-           "model_params", "Decimated", "StepProgress"]
+           "model_params", "StepProgress"]
 

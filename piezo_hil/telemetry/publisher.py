@@ -158,10 +158,16 @@ class _SinkWorker:
         self.thread = threading.Thread(target=self._run, name=f"telemetry-{sink.name}", daemon=True)
 
     # producer side (the control loop's thread)
-    def offer(self, batch: _Batch) -> None:
+    def offer(self, batch: _Batch, wait_s: float = 0.0) -> None:
+        """Queue a batch, or drop it (counted) if the queue is full. ``wait_s`` > 0 (open-loop
+        blocks, never the per-tick path) waits that long for room before dropping."""
         if self.pushed - self.consumed + batch.n > self.capacity:
-            self.dropped += batch.n
-            return
+            deadline = time.monotonic() + wait_s
+            while self.pushed - self.consumed + batch.n > self.capacity:
+                if time.monotonic() >= deadline or not self.thread.is_alive():
+                    self.dropped += batch.n
+                    return
+                time.sleep(0.002)
         self.pushed += batch.n
         self.q.put(batch)
 
@@ -269,7 +275,7 @@ class _Store(Protocol):
 
     def claim(self, rows: int) -> tuple[Any, int, int]: ...
     def commit(self, first_index: int, buf: Any, start: int, n: int) -> None: ...
-    def commit_array(self, first_index: int, rows: np.ndarray) -> None: ...
+    def commit_array(self, first_index: int, rows: np.ndarray, wait_s: float = 0.0) -> None: ...
     def offer_item(self, item: Any) -> None: ...
 
 
@@ -295,11 +301,11 @@ class _LocalBlocks:
         self._pos = start + n * self._rb
         self.commit_array(first_index, np.frombuffer(buf, np.float64, n * self._width, start).reshape(n, self._width))
 
-    def commit_array(self, first_index: int, rows: np.ndarray) -> None:
+    def commit_array(self, first_index: int, rows: np.ndarray, wait_s: float = 0.0) -> None:
         rows.flags.writeable = False  # shared by every sink: read only
         batch = _Batch(first_index, int(rows.shape[0]), rows)
         for w in self._workers:
-            w.offer(batch)
+            w.offer(batch, wait_s)
 
     def offer_item(self, item: Any) -> None:
         for w in self._workers:
@@ -319,9 +325,11 @@ class Recorder:
         flush_interval_s: float,
         queue_samples: int,
         poll_s: float,
+        block_wait_s: float = 30.0,
         host: _HostLink | None = None,
     ) -> None:
         self.info = info
+        self._block_wait_s = block_wait_s
         self._layout = info.layout
         self._ntheta = len(info.layout.theta_names)
         self._batch_size = batch_size
@@ -529,7 +537,7 @@ class Recorder:
         step = self._batch_size
         first_index = self._take(n, float(mat[-1, 0]))
         for i in range(0, n, step):  # the array goes as it is: no per-sample Python objects
-            self._store.commit_array(first_index + i, mat[i : i + step])
+            self._store.commit_array(first_index + i, mat[i : i + step], self._block_wait_s)
         self._reclaim()
 
     def event(self, kind: str, message: str, **fields: Any) -> None:
@@ -611,6 +619,7 @@ class Publisher:
         poll_s: float = 0.005,
         process: bool = False,
         queue_bytes: int = 64 << 20,
+        block_wait_s: float = 30.0,
     ) -> None:
         if batch_size < 1:
             raise DataError(f"batch_size must be >= 1, got {batch_size}")
@@ -618,7 +627,8 @@ class Publisher:
             raise DataError(f"queue_samples ({queue_samples}) must be >= batch_size ({batch_size})")
         self._factories = list(sinks)
         self._opts = dict(
-            batch_size=batch_size, flush_interval_s=flush_interval_s, queue_samples=queue_samples, poll_s=poll_s
+            batch_size=batch_size, flush_interval_s=flush_interval_s, queue_samples=queue_samples, poll_s=poll_s,
+            block_wait_s=block_wait_s,
         )
         self._host: _HostLink | None = None
         if process:
@@ -673,10 +683,13 @@ class Publisher:
 # virtual (they only grow; the byte is at position % size); a slot never wraps around the end.
 # Frames on the data pipe: uint32 length, one kind byte, payload.
 #   b"R": <QIQ first_index, n, ring position> : n rows of the current run at that position
+#   b"B": <QIQd first_index, n, ring position, wait_s> : the same for an open-loop block, which
+#         the host queues for its sinks waiting up to wait_s for room (rows of b"R" never wait)
 #   b"P": a pickled control object: first (factories, queue_samples, poll_s, ring path, ring size),
 #         then ("begin", RunInfo), Event, ("close", samples, events, duration_s, timeout_s), ("quit",)
-_F_RING, _F_PICKLE = b"R", b"P"
+_F_RING, _F_BLOCK, _F_PICKLE = b"R", b"B", b"P"
 _RING_REF = struct.Struct("<QIQ")
+_BLOCK_REF = struct.Struct("<QIQd")
 _RING_HDR = 64
 _F_SETPIPE_SZ = 1031  # fcntl command (Linux)
 
@@ -800,15 +813,24 @@ class _HostLink:
         self._v = v + n * self._rb
         self._push(_frame(_F_RING, _RING_REF.pack(first_index, n, v)))
 
-    def commit_array(self, first_index: int, rows: np.ndarray) -> None:
+    def commit_array(self, first_index: int, rows: np.ndarray, wait_s: float = 0.0) -> None:
+        """Copy an open-loop block into ring slots, waiting up to ``wait_s`` for free ones."""
         data = np.ascontiguousarray(rows, dtype=np.float64)
         n, rb, i = int(data.shape[0]), self._rb, 0
+        deadline = time.monotonic() + wait_s
         while i < n:
             buf, start, lim = self.claim(n - i)
             k = (lim - start) // rb
-            if self._claim_v >= 0:
+            v = self._claim_v
+            if v < 0 and self.error is None and time.monotonic() < deadline and self.proc.poll() is None:
+                self._pump()
+                time.sleep(0.002)
+                continue
+            if v >= 0:
                 buf[start : start + k * rb] = memoryview(data[i : i + k]).cast("B")
-                self.commit(first_index + i, buf, start, k)
+                self._v = v + k * rb
+                left = max(0.0, deadline - time.monotonic())
+                self._push(_frame(_F_BLOCK, _BLOCK_REF.pack(first_index + i, k, v, left)))
             i += k
 
     def offer_item(self, item: Any) -> None:
@@ -914,8 +936,12 @@ def _host_main() -> None:
             kind = buf[off + 4 : off + 5]
             payload = bytes(buf[off + 5 : off + 5 + n])
             off += 5 + n
-            if kind == _F_RING and workers is not None and ring is not None:
-                first, cnt, v = _RING_REF.unpack(payload)
+            wait_s = 0.0
+            if kind in (_F_RING, _F_BLOCK) and workers is not None and ring is not None:
+                if kind == _F_RING:
+                    first, cnt, v = _RING_REF.unpack(payload)
+                else:
+                    first, cnt, v, wait_s = _BLOCK_REF.unpack(payload)
                 arr = np.frombuffer(ring, np.float64, cnt * width, _RING_HDR + v % size).reshape(cnt, width).copy()
                 _U64.pack_into(ring, 0, v + cnt * width * 8)  # the slot is free again
                 arr.flags.writeable = False
@@ -950,5 +976,5 @@ def _host_main() -> None:
                 continue
             last_index = batch.first_index + batch.n
             for w in workers:
-                w.offer(batch)
+                w.offer(batch, wait_s)
         del buf[:off]
