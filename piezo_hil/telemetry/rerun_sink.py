@@ -83,7 +83,7 @@ class RerunSink:
         save: str | Path | None = None,
         connect_url: str | None = None,
         spawn: bool = False,
-        max_rate_hz: float = 10_000.0,
+        max_rate_hz: float = 5_000.0,
         loop_rate_hz: float = 1_000.0,
         send_interval_s: float = 0.1,
         queue_samples: int | None = None,
@@ -183,7 +183,6 @@ class RerunSink:
             return
         blocks, self._pending = self._pending, []
         rows = np.concatenate([b.rows for b in blocks]) if len(blocks) > 1 else blocks[0].rows
-        index = np.concatenate([np.arange(b.first_index, b.first_index + b.n) for b in blocks])
         if self._stride == 0:
             dt = (rows[-1, 0] - rows[0, 0]) / (len(rows) - 1) if len(rows) > 1 else 0.0
             if dt <= 0:
@@ -194,28 +193,39 @@ class RerunSink:
         rec = self._rec
         run_t = self._clock.map(rows[:, 0])  # the timeline never goes back, even if t_s restarts
         assert rec is not None
-        keep = index % self._stride == 0
-        sub = rows[keep]
-        if len(sub):
+        first = blocks[0].first_index
+        contiguous = all(b.first_index == a.first_index + a.n for a, b in zip(blocks, blocks[1:]))
+
+        def kept(stride: int) -> slice | np.ndarray:
+            """The rows whose run index is a multiple of ``stride``: a strided slice when the
+            blocks follow each other (the usual case), else a mask built from the indices."""
+            if contiguous:
+                return slice((-first) % stride, None, stride)
+            index = np.concatenate([np.arange(b.first_index, b.first_index + b.n) for b in blocks])
+            return index % stride == 0
+
+        keep = kept(self._stride)
+        cols = np.ascontiguousarray(rows[keep].T)  # one copy: every series below is a contiguous row
+        if cols.shape[1]:
             times = [rr.TimeColumn(TIMELINE, duration=run_t[keep])]
 
             def scalars(path: str, col: np.ndarray) -> None:
                 rec.send_columns(path, indexes=times, columns=rr.Scalars.columns(scalars=col))
 
-            scalars("/position/y_um", sub[:, 2])
-            scalars("/position/yd_um", sub[:, 4])
-            if not np.isnan(sub[:, 3]).all():
-                scalars("/position/y_true_um", sub[:, 3])
-            scalars("/error/e_um", sub[:, 2] - sub[:, 4])
-            scalars("/control/u_v", sub[:, 1])
-            scalars("/status/flags", sub[:, 6])
+            scalars("/position/y_um", cols[2])
+            scalars("/position/yd_um", cols[4])
+            if not np.isnan(cols[3]).all():
+                scalars("/position/y_true_um", cols[3])
+            scalars("/error/e_um", cols[2] - cols[4])
+            scalars("/control/u_v", cols[1])
+            scalars("/status/flags", cols[6])
             base = 7
             for k, f in enumerate(self._layout.term_fields):
-                scalars(f"/terms/{f}", sub[:, base + k])
+                scalars(f"/terms/{f}", cols[base + k])
             base += len(self._layout.term_fields)
             for k, f in enumerate(self._layout.theta_fields):
-                scalars(f"/theta/{f}", sub[:, base + k])
-        lkeep = index % self._loop_stride == 0
+                scalars(f"/theta/{f}", cols[base + k])
+        lkeep = kept(self._loop_stride)
         lp = rows[lkeep]
         if len(lp):
             pts = np.column_stack([lp[:, 1], -lp[:, 2]])

@@ -176,6 +176,9 @@ class RunClock:
         if t.size == 0:
             return t.copy()
         first_prev = t[0] if self._last_raw is None else self._last_raw
+        if t[0] >= first_prev and not (t[1:] < t[:-1]).any():  # no restart in this block: one pass
+            self._last_raw = float(t[-1])
+            return t + self.offset_s
         prev = np.concatenate(([first_prev], t[:-1]))
         shifts = np.where(t < prev, prev + self.dt_s - t, 0.0)
         out = t + self.offset_s + np.cumsum(shifts)

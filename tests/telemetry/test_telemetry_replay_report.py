@@ -103,9 +103,10 @@ def test_replay_opens_the_run_in_rerun_with_the_blueprint(tmp_path: Path) -> Non
     res = subprocess.run([str(Path(sys.executable).with_name("rerun")), "rrd", "verify", str(rrd)],
                          env={**os.environ, "CI": "1"}, capture_output=True, text=True, timeout=60)
     assert res.returncode == 0, res.stdout + res.stderr
-    assert np.array_equal(_scalars(rrd, "/control/u_v"), d["u"][::5])
-    assert np.allclose(_scalars(rrd, "/error/e_um"), d["e"][::5], atol=1e-12)
-    assert np.array_equal(_scalars(rrd, "/theta/theta_theta_2"), -d["t"][::5])
+    # the viewer gets 5 kHz of the 50 kHz run by default: every 10th sample
+    assert np.array_equal(_scalars(rrd, "/control/u_v"), d["u"][::10])
+    assert np.allclose(_scalars(rrd, "/error/e_um"), d["e"][::10], atol=1e-12)
+    assert np.array_equal(_scalars(rrd, "/theta/theta_theta_2"), -d["t"][::10])
     # the same default blueprint as a live run: the same views
     assert _view_names(rrd) == _view_names(_live_rrd(tmp_path)) >= {
         "Position and reference (µm)", "Tracking error e = y − y_d (µm)", "Control voltage u (V)",

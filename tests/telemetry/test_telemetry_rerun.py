@@ -140,7 +140,7 @@ def test_live_run_reaches_a_headless_rerun_server(tmp_path: Path) -> None:
             server.wait()
     got = _read(out)
     t, u = got["/control/u_v"]
-    assert np.array_equal(np.asarray(u), d["u"][::5])
+    assert np.array_equal(np.asarray(u), d["u"][::10])  # the default 5 kHz for the viewer
     assert got["/events"][1][-1].startswith("[run.end] 20000 samples")
 
 
