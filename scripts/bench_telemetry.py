@@ -143,6 +143,21 @@ def _proc_cpu(pid: int) -> float:
         return float("nan")
 
 
+def _cpu_times() -> list[int]:
+    """The machine's CPU time counters (/proc/stat: user nice system idle iowait irq softirq steal)."""
+    try:
+        with open("/proc/stat") as f:
+            return [int(x) for x in f.readline().split()[1:9]]
+    except (OSError, ValueError):
+        return [0] * 8
+
+
+def _steal_pct(a: list[int], b: list[int]) -> float:
+    """Share of the machine's CPU time taken by the hypervisor between two _cpu_times()."""
+    d = [y - x for x, y in zip(a, b)]
+    return 100.0 * d[7] / max(1, sum(d))
+
+
 def calibrate(target_us: float) -> int:
     """Controller passes for a bare tick of ``target_us`` of CPU time (wall time varies with load)."""
     for inner in range(1, 60):
@@ -168,6 +183,7 @@ def begin(pub: Publisher) -> Any:
 def overhead(ticks: int, reps: int, inner: int, tmp: Path) -> None:
     modes = ["off", "null", "none", "mcap", "rerun", "both", "mcap/p", "both/p"]
     load0 = os.getloadavg()[0]
+    st0 = _cpu_times()
     res: dict[str, list[float]] = {m: [] for m in modes}
     cpu: dict[str, list[float]] = {m: [] for m in modes}
     lost: dict[str, int] = {m: 0 for m in modes}
@@ -207,7 +223,9 @@ def overhead(ticks: int, reps: int, inner: int, tmp: Path) -> None:
     base = statistics.median(res["off"])
     bmin = min(res["off"])
     print(f"\n1. loop overhead ({ticks} ticks x {reps} reps in shuffled order; load average {load0:.2f} before,"
-          f" {os.getloadavg()[0]:.2f} after).")
+          f" {os.getloadavg()[0]:.2f} after; {_steal_pct(st0, _cpu_times()):.0f} % of the machine's CPU time stolen"
+          " by the hypervisor).")
+    print("   Wall times include every wait for a CPU; on a loaded or oversubscribed machine trust the CPU columns.")
     print("   Wall clock µs/tick: median, best, best vs best off; 'paired': median over reps of (mode / recording")
     print("   off in the same rep) - 1; 'loop CPU': CPU time of the loop's own thread per tick (median) and its")
     print("   paired overhead; 'waits/s': the loop thread's voluntary context switches per second (GIL hand-overs).")

@@ -49,7 +49,7 @@ from piezo_hil.errors import ConfigError, DataError, LifecycleError
 from piezo_hil.telemetry.schema import CORE_FIELDS, SampleLayout
 
 _NAN = math.nan
-_BUFFER_ROWS = 1 << 14  # rows per preallocated block in thread mode (≈2 MB at 15 fields)
+_BUFFER_ROWS = 1 << 13  # rows per preallocated block in thread mode (≈1 MB at 15 fields)
 _F64 = struct.Struct("<d")
 _U64 = struct.Struct("<Q")
 
@@ -280,26 +280,41 @@ class _Store(Protocol):
 
 
 class _LocalBlocks:
-    """Thread mode: rows are packed into bytearrays of ``rows_per_buffer`` rows; each committed
-    part goes to every worker as a read-only numpy view (no copy). A buffer is never written
-    twice: when it is full a new one is allocated, and the old one lives as long as its views."""
+    """Thread mode: rows are packed into float64 buffers of ``rows_per_buffer`` rows; each
+    committed part goes to every worker as a read-only numpy view (no copy). A buffer is written
+    again only once no view of it is left (its reference count says so): a few buffers cycle,
+    their pages stay mapped and warm, and a sink may keep a block as long as it likes."""
+
+    _POOL = 4
 
     def __init__(self, workers: Sequence[_SinkWorker], width: int, rows_per_buffer: int) -> None:
         self._workers = list(workers)
         self._width = width
         self._rb = width * 8
+        self._rows = rows_per_buffer
         self._cap = rows_per_buffer * self._rb
-        self._buf = bytearray(self._cap)
+        self._pool: list[np.ndarray] = []
+        self._buf = self._fresh()
         self._pos = 0
+
+    def _fresh(self) -> np.ndarray:
+        for b in self._pool:
+            if sys.getrefcount(b) <= 3:  # the pool, this loop and the call: no view, no claim left
+                return b
+        b = np.empty(self._rows * self._width, np.float64)
+        if len(self._pool) < self._POOL:
+            self._pool.append(b)
+        return b
 
     def claim(self, rows: int) -> tuple[Any, int, int]:
         if self._pos + self._rb > self._cap:
-            self._buf, self._pos = bytearray(self._cap), 0
+            self._buf, self._pos = self._fresh(), 0
         return self._buf, self._pos, min(self._cap, self._pos + rows * self._rb)
 
     def commit(self, first_index: int, buf: Any, start: int, n: int) -> None:
         self._pos = start + n * self._rb
-        self.commit_array(first_index, np.frombuffer(buf, np.float64, n * self._width, start).reshape(n, self._width))
+        a = start // 8
+        self.commit_array(first_index, buf[a : a + n * self._width].reshape(n, self._width))
 
     def commit_array(self, first_index: int, rows: np.ndarray, wait_s: float = 0.0) -> None:
         rows.flags.writeable = False  # shared by every sink: read only

@@ -111,3 +111,36 @@ def test_open_loop_blocks_wait_for_the_host_process_too(tmp_path: Path) -> None:
     assert s.lost == 0
     run = load_run(s.path)
     assert np.array_equal(run.index, np.arange(n)) and np.array_equal(run.y_um, -u)
+
+
+class _Keeper:
+    """Keeps every block it is given (the views themselves, not copies) until the run ends."""
+
+    name = "keeper"
+    path = None
+
+    def __init__(self) -> None:
+        self.blocks: list[Any] = []
+
+    def open_run(self, info: Any) -> None: ...
+    def write_block(self, block: Any) -> None: self.blocks.append(block)
+    def write_event(self, event: Any) -> None: ...
+    def write_loss(self, first_index: int, count: int, reason: str) -> None: ...
+    def close_run(self, summary: Any) -> None: ...
+
+
+def test_blocks_a_sink_keeps_are_never_overwritten() -> None:
+    # 100k samples fill a dozen packing buffers: a buffer is reused only when no block of it is held
+    keeper = _Keeper()
+    rec = Publisher([lambda: keeper], batch_size=1000).begin_run("keep", term_names=("a",))
+    n = 100_000
+    for i in range(n):
+        rec.sample(i * 2e-5, float(i), -float(i), None, 0.0, 0.0, (float(i % 7),), (), i % 3)
+    assert rec.close().lost == 0
+    rows = np.concatenate([b.rows for b in keeper.blocks])
+    assert np.array_equal(np.concatenate([np.arange(b.first_index, b.first_index + b.n) for b in keeper.blocks]),
+                          np.arange(n))
+    i = np.arange(n, dtype=float)
+    assert np.array_equal(rows[:, 1], i) and np.array_equal(rows[:, 2], -i) and np.isnan(rows[:, 3]).all()
+    assert np.array_equal(rows[:, 7], i % 7) and np.array_equal(rows[:, 6], i % 3)
+    assert all(not b.rows.flags.writeable for b in keeper.blocks)
