@@ -228,24 +228,28 @@ def overhead(ticks: int, reps: int, inner: int, tmp: Path) -> None:
     print("   Wall times include every wait for a CPU; on a loaded or oversubscribed machine trust the CPU columns.")
     print("   Wall clock µs/tick: median, best, best vs best off; 'paired': median over reps of (mode / recording")
     print("   off in the same rep) - 1; 'loop CPU': CPU time of the loop's own thread per tick (median) and its")
-    print("   paired overhead; 'waits/s': the loop thread's voluntary context switches per second (GIL hand-overs).")
+    print("   paired overhead; 'CPU min+': best loop CPU of the mode against the best with recording off (other")
+    print("   processes only ever add CPU time: the least disturbed reps); 'waits/s': the loop thread's voluntary")
+    print("   context switches per second (GIL hand-overs).")
     print("   none: a publisher without sinks (the hot path alone); mcap/rerun/both: sinks in threads; /p: in a")
     print("   host process.")
     print(f"   {'mode':<8}{'median':>8}{'best':>8}{'best+':>8}{'paired':>9}{'loop CPU':>10}{'paired':>9}"
-          f"{'waits/s':>9}{'lost':>6}")
+          f"{'CPU min+':>10}{'waits/s':>9}{'lost':>6}")
+    cmin = min(cpu["off"])
     for m in modes:
         med, best, c = statistics.median(res[m]), min(res[m]), statistics.median(cpu[m])
         pr = statistics.median(paired[m]) * 100
         pc = statistics.median(pcpaired[m]) * 100
         print(f"   {m:<8}{med:>8.2f}{best:>8.2f}{(best / bmin - 1) * 100:>7.1f}%{pr:>8.1f}%"
-              f"{c:>10.2f}{pc:>8.1f}%{statistics.median(vcs[m]):>9.0f}{lost[m]:>6}")
+              f"{c:>10.2f}{pc:>8.1f}%{(min(cpu[m]) / cmin - 1) * 100:>9.1f}%{statistics.median(vcs[m]):>9.0f}{lost[m]:>6}")
     pb = statistics.median(pcpu["off"])
     print("\n   CPU per tick (µs, median; load-robust): all threads of the loop's process over run + close,")
     print("   and the sink-host process. With sinks in threads their work shares the loop's interpreter lock.")
-    print(f"   {'mode':<8}{'process':>9}{'overhead':>10}{'host':>8}")
+    print(f"   {'mode':<8}{'process':>9}{'overhead':>10}{'min+':>8}{'host':>8}")
+    pmin = min(pcpu["off"])
     for m in modes:
         pc, hc = statistics.median(pcpu[m]), statistics.median(hcpu[m])
-        print(f"   {m:<8}{pc:>9.2f}{(pc / pb - 1) * 100:>9.1f}%{hc:>8.2f}")
+        print(f"   {m:<8}{pc:>9.2f}{(pc / pb - 1) * 100:>9.1f}%{(min(pcpu[m]) / pmin - 1) * 100:>7.1f}%{hc:>8.2f}")
 
 
 def sustained(seconds: float, inner: int, tmp: Path) -> None:

@@ -85,7 +85,7 @@ class RerunSink:
         spawn: bool = False,
         max_rate_hz: float = 5_000.0,
         loop_rate_hz: float = 1_000.0,
-        send_interval_s: float = 0.1,
+        send_interval_s: float = 0.2,
         queue_samples: int | None = None,
         flush_timeout_s: float = 5.0,
     ) -> None:
