@@ -13,8 +13,11 @@
    end-to-end rate: samples recorded as fast as possible, timed until every sink wrote them.
 3. Sink capacity: how many samples/s each sink's worker can write (blocks fed directly).
 
+0. The real loop: ``procedures.track`` on twin:// (servo step + ARC + reference filter), timed
+   from its first to its last hook call, with recording off and with each sink configuration.
+
 Usage: PYTHONPATH=. python scripts/bench_telemetry.py [--ticks 40000] [--reps 12] [--paced-s 5]
-       [--tick-us 16.5] [--sections overhead,sustained,capacity]
+       [--tick-us 16.5] [--sections real,overhead,sustained,capacity]
 Timings depend on the machine and its load; they are printed, never asserted.
 """
 
@@ -252,6 +255,61 @@ def overhead(ticks: int, reps: int, inner: int, tmp: Path) -> None:
         print(f"   {m:<8}{pc:>9.2f}{(pc / pb - 1) * 100:>9.1f}%{(min(pcpu[m]) / pmin - 1) * 100:>7.1f}%{hc:>8.2f}")
 
 
+def real_loop(ticks: int, reps: int, tmp: Path) -> None:
+    """The real tracking loop (``procedures.track``: twin:// servo step + ARC + filter), timed
+    between its first and last hook call, with recording off and with each sink configuration."""
+    from piezo_hil.config import load_config, servo_rate_hz
+    from piezo_hil.hal import open_bridge  # type: ignore[attr-defined]
+    from piezo_hil.procedures.build import build_controller, build_trajectory, controller_names
+    from piezo_hil.procedures.track import track
+
+    cfg = load_config()
+    rate = int(servo_rate_hz(cfg))
+    traj = build_trajectory(cfg)
+    terms, thetas = controller_names(cfg)
+    modes = ["off", "none", "mcap", "both", "mcap/p", "both/p"]
+    pubs = {m: make_publisher(m, tmp) for m in modes if m != "off"}
+    cpu: dict[str, list[float]] = {m: [] for m in modes}
+    wall: dict[str, list[float]] = {m: [] for m in modes}
+    lost = dict.fromkeys(modes, 0)
+    load0, st0 = os.getloadavg()[0], _cpu_times()
+    order_rng = random.Random(3)
+    for _ in range(reps):
+        order = modes[:]
+        order_rng.shuffle(order)
+        for m in order:
+            bridge = open_bridge("twin://")
+            marks: list[tuple[int, float, float]] = []
+
+            def hook(k: int, n: int) -> None:
+                marks.append((k, time.perf_counter(), time.thread_time()))
+
+            rec = None if m == "off" else pubs[m].begin_run("track", term_names=terms, theta_names=thetas,
+                                                            sample_rate_hz=rate)
+            try:
+                track(bridge, build_controller(cfg, traj), traj, rate_hz=rate, duration_s=ticks / rate,
+                      initialise=None, rec=rec, hook=hook)
+            finally:
+                bridge.close()
+            if rec is not None:
+                lost[m] += rec.close().lost
+            (k0, w0, c0), (k1, w1, c1) = marks[0], marks[-1]
+            wall[m].append((w1 - w0) / (k1 - k0) * 1e6)
+            cpu[m].append((c1 - c0) / (k1 - k0) * 1e6)
+    for pub in pubs.values():
+        pub.close()
+    print(f"\n0. the real loop: procedures.track on twin:// ({cfg.controller.type}, {rate} Hz, {ticks} ticks x {reps}"
+          f" reps, shuffled; load {load0:.2f} -> {os.getloadavg()[0]:.2f}, steal {_steal_pct(st0, _cpu_times()):.0f} %)")
+    print("   µs per tick between the first and last hook call: wall median; CPU of the loop's thread, median and")
+    print("   best, and their overheads (paired median; best against best off)")
+    print(f"   {'mode':<8}{'wall':>8}{'CPU':>8}{'best':>8}{'paired':>9}{'best+':>8}{'lost':>6}")
+    best_off = min(cpu["off"])
+    for m in modes:
+        pr = statistics.median([a / b - 1 for a, b in zip(cpu[m], cpu["off"])]) * 100
+        print(f"   {m:<8}{statistics.median(wall[m]):>8.2f}{statistics.median(cpu[m]):>8.2f}{min(cpu[m]):>8.2f}"
+              f"{pr:>8.1f}%{(min(cpu[m]) / best_off - 1) * 100:>7.1f}%{lost[m]:>6}")
+
+
 def sustained(seconds: float, inner: int, tmp: Path) -> None:
     n = int(seconds * FS)
     _, late_off = run_loop(Loop(inner), n, None, paced=True)
@@ -335,8 +393,8 @@ def main() -> None:
     ap.add_argument("--reps", type=int, default=12)
     ap.add_argument("--tick-us", type=float, default=16.5, help="target CPU cost of the bare tick (twin step + ARC)")
     ap.add_argument("--paced-s", type=float, default=5.0)
-    ap.add_argument("--sections", default="overhead,sustained,capacity",
-                    help="comma-separated subset of overhead, sustained, capacity")
+    ap.add_argument("--sections", default="real,overhead,sustained,capacity",
+                    help="comma-separated subset of real, overhead, sustained, capacity")
     a = ap.parse_args()
     sections = set(a.sections.split(","))
     inner = calibrate(a.tick_us)
@@ -347,6 +405,8 @@ def main() -> None:
         print(f"bench_telemetry: tick = {inner} controller passes, {cpu_us:.1f} µs CPU, {loop_us:.1f} µs wall bare"
               f" (target {a.tick_us} µs CPU);"
               f" {os.cpu_count()} cores, load {os.getloadavg()[0]:.2f}")
+        if "real" in sections:
+            real_loop(a.ticks // 2, a.reps, tmp)
         if "overhead" in sections:
             overhead(a.ticks, a.reps, inner, tmp)
         if "sustained" in sections:
