@@ -52,12 +52,18 @@ def set_realtime_priority(priority: int) -> str | None:
 
 
 def _cmd_serve(args: argparse.Namespace) -> int:
+    from piezo_hil.hal.rt import apply_realtime
+
     device = build_device(args)
     if args.rt_priority is not None:
         why = set_realtime_priority(args.rt_priority)
         if why is not None:
             print(f"firmware_sim serve: cannot run SCHED_FIFO {args.rt_priority} ({why}); "
                   "serving at normal priority", file=sys.stderr, flush=True)
+    settings = apply_realtime(cpu=args.pin, gc_off=args.gc_off,
+                              timer_slack_ns=1 if args.realtime or args.paced_echo is not None else None)
+    print(f"firmware_sim serve: {settings.describe()}; spin {args.spin_us:g} us", file=sys.stderr, flush=True)
+    spin_s = args.spin_us * 1e-6
 
     def on_signal(signum: int, _frame: object) -> None:
         raise _Stop(signum)
@@ -66,9 +72,9 @@ def _cmd_serve(args: argparse.Namespace) -> int:
     signal.signal(signal.SIGINT, on_signal)
     try:
         if args.pty:
-            serve_pty(device, on_ready=print_ready)
+            serve_pty(device, on_ready=print_ready, spin_s=spin_s)
         else:
-            serve_tcp(device, port=args.tcp, host=args.host, on_ready=lambda p: print_ready(str(p)))
+            serve_tcp(device, port=args.tcp, host=args.host, on_ready=lambda p: print_ready(str(p)), spin_s=spin_s)
     except _Stop:
         pass
     except OSError as exc:
@@ -130,6 +136,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     serve.add_argument("--rt-priority", type=int, default=None, metavar="N",
                        help="serve under SCHED_FIFO priority N (1..99), as a real-time bench would; needs root "
                             "or CAP_SYS_NICE")
+    serve.add_argument("--pin", type=int, default=None, metavar="CPU",
+                       help="pin the server to this CPU (os.sched_setaffinity); give the host another one")
+    serve.add_argument("--gc-off", action="store_true",
+                       help="freeze the heap and turn the garbage collector off while serving (no gc pauses)")
+    serve.add_argument("--spin-us", type=float, default=0.0, metavar="US",
+                       help="poll without sleeping for the last US microseconds before each real-time tick "
+                            "(punctual ticks at the cost of CPU; default 0: sleep in select)")
     serve.set_defaults(func=_cmd_serve)
 
     inspect = sub.add_parser("inspect", help="print a twin's parameters")
@@ -141,6 +154,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.error(f"--paced-echo {args.paced_echo}: the rate must be > 0 Hz")
     if getattr(args, "rt_priority", None) is not None and not 1 <= args.rt_priority <= 99:
         parser.error(f"--rt-priority {args.rt_priority}: SCHED_FIFO priorities are 1..99")
+    if getattr(args, "spin_us", None) is not None and not 0.0 <= args.spin_us <= 100_000:
+        parser.error(f"--spin-us {args.spin_us}: 0..100000 us")
+    if getattr(args, "pin", None) is not None and not 0 <= args.pin < (os.cpu_count() or 1):
+        parser.error(f"--pin {args.pin}: this machine has CPUs 0..{(os.cpu_count() or 1) - 1}")
     if getattr(args, "tcp", None) is not None and not 0 <= args.tcp <= 65535:
         parser.error(f"--tcp {args.tcp}: a port is 0..65535")
     return int(args.func(args))

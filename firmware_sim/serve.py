@@ -30,14 +30,16 @@ import sys
 import termios
 import time
 import tty
+from array import array
 from collections.abc import Callable
-from typing import Protocol, TextIO, runtime_checkable
+from typing import Any, Protocol, TextIO, runtime_checkable
 
 __all__ = ["ByteDevice", "serve_pty", "serve_tcp", "ServerStats"]
 
 _READ_CHUNK = 65536
 _MAX_PENDING = 4 * 1024 * 1024  # bytes held for a host that does not read; older output is dropped
 _MAX_WAIT_S = 0.5  # upper bound of one wait, so that `stop` is seen
+_MAX_LATENESS = 2_000_000  # poll lateness samples kept per session (16 MB)
 
 
 @runtime_checkable
@@ -74,12 +76,51 @@ class ServerStats:
 class _Pump:
     """The device side of one server: schedules polls and holds output not yet written."""
 
-    def __init__(self, device: ByteDevice, stats: ServerStats, log: Callable[[str], None]) -> None:
+    def __init__(self, device: ByteDevice, stats: ServerStats, log: Callable[[str], None],
+                 spin_s: float = 0.0) -> None:
         self.device = device
         self.stats = stats
         self.log = log
         self.out = bytearray()
+        self.spin_s = spin_s
         self.next_poll_s = time.monotonic() + self._interval()
+        self.lateness = array("d")   # s by which each due poll (a real-time tick) ran late
+
+    def wait(self, rlist: list[Any], wlist: list[Any]) -> list[Any]:
+        """``select`` until input, writability or the next poll; returns the readable list.
+
+        With ``spin_s`` > 0 the last ``spin_s`` before a poll is spent polling the descriptors
+        without sleeping, so the poll runs on time even when waking from a sleep would be late
+        (a real-time tick), and input that arrives just before it is read before it.
+        """
+        now = time.monotonic()
+        wait = self.wait_s(now)
+        spin = self.spin_s
+        if spin <= 0.0 or wait >= _MAX_WAIT_S or wlist:
+            return select.select(rlist, wlist, [], wait)[0]
+        if wait > spin:
+            readable = select.select(rlist, wlist, [], wait - spin)[0]
+            if readable:
+                return readable
+        due = self.next_poll_s
+        clock = time.monotonic
+        while True:
+            readable = select.select(rlist, wlist, [], 0.0)[0]
+            if readable or clock() >= due:
+                return readable
+
+    def lateness_text(self) -> str:
+        """Percentiles of how late the due polls ran (the emulator's own tick jitter)."""
+        lat = sorted(self.lateness)
+        n = len(lat)
+        if n == 0:
+            return "no timed polls"
+
+        def pct(q: float) -> float:
+            return lat[min(n - 1, int(q * n))] * 1e6
+
+        return (f"poll lateness n={n} p50={pct(0.5):.1f} p99={pct(0.99):.1f} p99.9={pct(0.999):.1f} "
+                f"max={lat[-1] * 1e6:.1f} us")
 
     def _interval(self) -> float:
         dt = float(self.device.poll_interval_s())
@@ -108,6 +149,8 @@ class _Pump:
 
     def maybe_poll(self, now_s: float, connected: bool) -> None:
         if now_s >= self.next_poll_s:
+            if len(self.lateness) < _MAX_LATENESS:
+                self.lateness.append(now_s - self.next_poll_s)
             self._queue(self.device.poll(now_s), connected)
             self.next_poll_s = now_s + self._interval()
 
@@ -116,7 +159,8 @@ class _Pump:
         self.out.clear()
         self.device.link_lost(now_s)
         self.next_poll_s = now_s + self._interval()
-        self.log(f"link lost: {why}")
+        self.log(f"link lost: {why}; {self.lateness_text()}")
+        self.lateness = array("d")
 
 
 def _stderr_log(msg: str) -> None:
@@ -143,11 +187,13 @@ def serve_pty(
     stop: Callable[[], bool] = lambda: False,
     log: Callable[[str], None] = _stderr_log,
     idle_check_s: float = 0.01,
+    spin_s: float = 0.0,
 ) -> ServerStats:
     """Serve ``device`` on a new pseudo-terminal until ``stop()`` is true.
 
     ``on_ready(path)`` is called with the follower's path (``/dev/pts/N``) once the pty exists.
     Hosts may open and close that path any number of times; each close is a lost link.
+    ``spin_s``: poll without sleeping for this long before each due device poll (see ``_Pump.wait``).
     """
     stats = ServerStats()
     leader, follower = pty.openpty()
@@ -157,7 +203,7 @@ def serve_pty(
     # hide the host's hang-up from us.
     os.close(follower)
     os.set_blocking(leader, False)
-    pump = _Pump(device, stats, log)
+    pump = _Pump(device, stats, log, spin_s)
     connected = False
 
     def hang_up(now_s: float, why: str) -> None:
@@ -183,8 +229,7 @@ def serve_pty(
     try:
         on_ready(path)
         while not stop():
-            now = time.monotonic()
-            readable, writable, _ = select.select([leader], [leader] if pump.out else [], [], pump.wait_s(now))
+            readable = pump.wait([leader], [leader] if pump.out else [])
             now = time.monotonic()
             hung_up = False
             if readable:
@@ -232,12 +277,14 @@ def serve_tcp(
     on_ready: Callable[[int], None],
     stop: Callable[[], bool] = lambda: False,
     log: Callable[[str], None] = _stderr_log,
+    spin_s: float = 0.0,
 ) -> ServerStats:
     """Serve ``device`` on a TCP port (0: the OS picks one) until ``stop()`` is true.
 
     ``on_ready(port)`` is called with the bound port. One host at a time: a second
     connection while one is active is accepted and closed at once (the host sees
-    "socket disconnected"). TCP_NODELAY is set on every connection.
+    "socket disconnected"). TCP_NODELAY is set on every connection. ``spin_s`` as for
+    :func:`serve_pty`.
     """
     stats = ServerStats()
     lsock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
@@ -246,7 +293,7 @@ def serve_tcp(
     lsock.listen(4)
     lsock.setblocking(False)
     bound = lsock.getsockname()[1]
-    pump = _Pump(device, stats, log)
+    pump = _Pump(device, stats, log, spin_s)
     client: socket.socket | None = None
 
     def drop_client(now_s: float, why: str) -> None:
@@ -267,10 +314,9 @@ def serve_tcp(
     try:
         on_ready(bound)
         while not stop():
-            now = time.monotonic()
             rlist: list[socket.socket] = [lsock] if client is None else [lsock, client]
             wlist = [client] if client is not None and pump.out else []
-            readable, _, _ = select.select(rlist, wlist, [], pump.wait_s(now))
+            readable = pump.wait(rlist, wlist)
             now = time.monotonic()
             if client is not None and client in readable:
                 try:

@@ -91,8 +91,8 @@ class ServerHandle:
 
 def _server_argv(where: Sequence[str], *, echo: bool, echo_tick_s: float | None, twin: str | None,
                  seed: int | None, realtime: bool, paced_echo_hz: float | None = None,
-                 rt_priority: int | None = None) -> list[str]:
-    argv = [sys.executable, "-m", "firmware_sim", "serve", *where]
+                 rt_priority: int | None = None, extra: Sequence[str] = ()) -> list[str]:
+    argv = [sys.executable, "-m", "firmware_sim", "serve", *where, *extra]
     if rt_priority is not None:
         argv += ["--rt-priority", str(rt_priority)]
     if paced_echo_hz is not None:
@@ -156,10 +156,14 @@ def _running(handle: ServerHandle) -> Iterator[ServerHandle]:
 @contextmanager
 def serve_pty(*, echo: bool = False, echo_tick_s: float | None = None, twin: str | None = None,
               seed: int | None = None, realtime: bool = False,
-              paced_echo_hz: float | None = None, rt_priority: int | None = None) -> Iterator[ServerHandle]:
-    """A pty server in its own process; ``handle.url`` is ``serial:///dev/pts/N``."""
+              paced_echo_hz: float | None = None, rt_priority: int | None = None,
+              extra: Sequence[str] = ()) -> Iterator[ServerHandle]:
+    """A pty server in its own process; ``handle.url`` is ``serial:///dev/pts/N``.
+
+    ``extra``: more ``serve`` options, e.g. ``("--pin", "1", "--gc-off", "--spin-us", "200")``.
+    """
     argv = _server_argv(["--pty"], echo=echo, echo_tick_s=echo_tick_s, twin=twin, seed=seed, realtime=realtime,
-                        paced_echo_hz=paced_echo_hz, rt_priority=rt_priority)
+                        paced_echo_hz=paced_echo_hz, rt_priority=rt_priority, extra=extra)
     with _running(start_server(argv, lambda line: f"serial://{line}")) as handle:
         yield handle
 
@@ -167,10 +171,11 @@ def serve_pty(*, echo: bool = False, echo_tick_s: float | None = None, twin: str
 @contextmanager
 def serve_tcp(*, port: int = 0, echo: bool = False, echo_tick_s: float | None = None, twin: str | None = None,
               seed: int | None = None, realtime: bool = False,
-              paced_echo_hz: float | None = None, rt_priority: int | None = None) -> Iterator[ServerHandle]:
+              paced_echo_hz: float | None = None, rt_priority: int | None = None,
+              extra: Sequence[str] = ()) -> Iterator[ServerHandle]:
     """A loopback TCP server in its own process; ``handle.url`` is ``socket://127.0.0.1:PORT``."""
     argv = _server_argv(["--tcp", str(port)], echo=echo, echo_tick_s=echo_tick_s, twin=twin, seed=seed,
-                        realtime=realtime, paced_echo_hz=paced_echo_hz, rt_priority=rt_priority)
+                        realtime=realtime, paced_echo_hz=paced_echo_hz, rt_priority=rt_priority, extra=extra)
     with _running(start_server(argv, lambda line: f"socket://127.0.0.1:{int(line)}")) as handle:
         yield handle
 

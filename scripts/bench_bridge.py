@@ -47,6 +47,65 @@ TRANSPORTS = ("in-process", "pty", "socket", "usb-emulated")
 
 
 @dataclass
+class RunSettings:
+    """How the host and the server processes are run (bench options, printed in the header)."""
+
+    rt_priority: int | None = None   # SCHED_FIFO priority of host and servers
+    pin: bool = False                # host on CPU 0, servers on CPU 1
+    gc_off: bool = False             # gc frozen and off in host and servers
+    spin_us: float = 0.0             # servers poll without sleeping this long before a real-time tick
+
+    def server_args(self) -> list[str]:
+        out: list[str] = []
+        if self.pin:
+            out += ["--pin", "1"]
+        if self.gc_off:
+            out.append("--gc-off")
+        if self.spin_us > 0:
+            out += ["--spin-us", f"{self.spin_us:g}"]
+        return out
+
+
+RUN = RunSettings()
+
+
+def server_cpu_s(pid: int | None) -> float:
+    """CPU time (s) a process has run so far, from /proc/PID/schedstat (ns resolution); nan if unknown."""
+    if pid is None:
+        return math.nan
+    try:
+        with open(f"/proc/{pid}/schedstat") as f:
+            return int(f.read().split()[0]) * 1e-9
+    except (OSError, ValueError, IndexError):
+        return math.nan
+
+
+@dataclass
+class CpuSplit:
+    """CPU µs per round trip on each side, beside the wall-clock µs per round trip."""
+
+    host_us: float
+    device_us: float
+    wall_us: float
+
+    def text(self) -> str:
+        other = self.wall_us - self.host_us - (self.device_us if math.isfinite(self.device_us) else 0.0)
+        dev = f"{self.device_us:5.1f}" if math.isfinite(self.device_us) else "    -"
+        return (f"per round trip: host CPU {self.host_us:5.1f} µs, device CPU {dev} µs, "
+                f"rest (kernel wake-ups, waiting) {other:5.1f} µs of {self.wall_us:5.1f} µs")
+
+
+@contextmanager
+def cpu_split(n_ref: list[int], wall_ref: list[float], pid: int | None, out: list[CpuSplit]) -> Iterator[None]:
+    """Measure host thread CPU and the server's CPU over a block; n and wall seconds come from the block."""
+    h0, d0 = time.thread_time(), server_cpu_s(pid)
+    yield
+    h1, d1 = time.thread_time(), server_cpu_s(pid)
+    n = max(1, n_ref[0])
+    out.append(CpuSplit((h1 - h0) / n * 1e6, (d1 - d0) / n * 1e6, wall_ref[0] / n * 1e6))
+
+
+@dataclass
 class Figures:
     """Round-trip figures of one measurement."""
 
@@ -101,40 +160,105 @@ def raw_round_trips(t: TransportBase, seconds: float, warmup: int = 200) -> Figu
     return Figures(len(lat), now - start, lat)
 
 
+def pyserial_round_trips(url: str, seconds: float, warmup: int = 200) -> Figures:
+    """The same echo round trip through pyserial's own API: ``Serial.write`` and ``Serial.read(16)``.
+
+    For comparison only: the HAL does not read through ``Serial.read`` (a select + read loop per
+    call with its own timeout handling) but through the port's file descriptor (``transports/serial.py``).
+    """
+    import serial
+
+    from piezo_hil.hal.transports.serial import _split_native
+
+    if url.startswith("socket://"):
+        port = serial.serial_for_url(url, timeout=2.0)
+        import socket as _socket
+
+        port._socket.setsockopt(_socket.IPPROTO_TCP, _socket.TCP_NODELAY, 1)
+    else:
+        path, _ = _split_native(url)
+        port = serial.serial_for_url(path, timeout=2.0, baudrate=115200)
+    try:
+        for _ in range(warmup):
+            port.write(RAW_FRAME)
+            port.read(16)
+        lat: list[float] = []
+        clock = time.perf_counter
+        start = now = clock()
+        end = start + seconds
+        while now < end:
+            t0 = clock()
+            port.write(RAW_FRAME)
+            got = port.read(16)
+            now = clock()
+            lat.append(now - t0)
+            if got != RAW_FRAME:
+                raise RuntimeError(f"echo corrupted the frame: {got!r}")
+        return Figures(len(lat), now - start, lat)
+    finally:
+        port.close()
+
+
 @contextmanager
-def raw_link(name: str) -> Iterator[TransportBase]:
-    """An open transport to an echo device over the named link."""
+def raw_link(name: str) -> Iterator[tuple[TransportBase, object]]:
+    """An open transport to an echo device over the named link, and the server handle (or None)."""
     if name == "in-process":
         t: TransportBase = DirectTransport(EchoDevice())
         try:
-            yield t
+            yield t, None
         finally:
             t.close()
     elif name in ("pty", "socket"):
         serve = serve_pty if name == "pty" else serve_tcp
-        with serve(echo=True) as srv:
+        with serve(echo=True, rt_priority=RUN.rt_priority, extra=RUN.server_args()) as srv:
             t = open_serial(srv.url)
             try:
-                yield t
+                yield t, srv
             finally:
                 t.close()
     elif name == "usb-emulated":
         t = open_usb("usb://1209:0001", backend=EmulatedUsbBackend(EchoDevice()))
         try:
-            yield t
+            yield t, None
         finally:
             t.close()
     else:
         raise ValueError(name)
 
 
+def _pid(srv: object) -> int | None:
+    return getattr(srv, "pid", None)
+
+
+def raw_once(name: str, seconds: float) -> tuple[Figures, CpuSplit]:
+    """One raw run over a fresh server, with the CPU split."""
+    with raw_link(name) as (t, srv):
+        raw_round_trips(t, 0.1)
+        n: list[int] = [0]
+        wall: list[float] = [0.0]
+        cs: list[CpuSplit] = []
+        with cpu_split(n, wall, _pid(srv), cs):
+            fig = raw_round_trips(t, seconds, warmup=0)
+            n[0], wall[0] = fig.n, fig.seconds
+    return fig, cs[0]
+
+
 def bench_raw(seconds: float) -> dict[str, Figures]:
-    print(f"\nRAW link, 16-byte request/response to an echo device, {seconds:g} s each")
+    print(f"\nRAW link, 16-byte request/response to an echo device, {seconds:g} s each, through the HAL's "
+          "transport (os.read/os.write on the descriptor pyserial opened; socket: recv/sendall)")
     out: dict[str, Figures] = {}
     for name in TRANSPORTS:
-        with raw_link(name) as t:
-            out[name] = raw_round_trips(t, seconds)
-        print(f"  {name:13s} {out[name].row()}")
+        fig, cs = raw_once(name, seconds)
+        out[name] = fig
+        print(f"  {name:13s} {fig.row()}")
+        if name in ("pty", "socket"):
+            print(f"  {'':13s} {cs.text()}")
+    for name in ("pty", "socket"):
+        with raw_link(name) as (_t, srv):
+            _t.close()   # the echo server serves one host at a time: pyserial opens it anew
+            time.sleep(0.05)
+            fig = pyserial_round_trips(srv.url, seconds)  # type: ignore[attr-defined]
+        print(f"  {name + ' (pyserial)':13s} {fig.row()}  through Serial.write/Serial.read(16), for comparison")
     return out
 
 
@@ -183,6 +307,18 @@ def raw_paced(t: TransportBase, rate_hz: float, seconds: float) -> PacedResult:
     return PacedResult(rate_hz, seq, misses, lat)
 
 
+LATENESS_NOTES: list[str] = []   # the servers' own tick lateness, one line per real-time run
+
+
+def _server_lateness(srv: object) -> str:
+    """After the host closed the link: the server's log line with its poll lateness percentiles."""
+    if srv is None:
+        return ""
+    srv.wait_log("poll lateness", 3.0)  # type: ignore[attr-defined]
+    lines = [ln for ln in srv.log().splitlines() if "poll lateness" in ln]  # type: ignore[attr-defined]
+    return lines[-1].split("; ", 1)[-1] if lines else ""
+
+
 @contextmanager
 def paced_link(name: str, rate_hz: float) -> Iterator[TransportBase]:
     """An open transport to a PacedEchoDevice at ``rate_hz`` over the named link."""
@@ -194,12 +330,13 @@ def paced_link(name: str, rate_hz: float) -> Iterator[TransportBase]:
             t.close()
     elif name in ("pty", "socket"):
         serve = serve_pty if name == "pty" else serve_tcp
-        with serve(paced_echo_hz=rate_hz) as srv:
+        with serve(paced_echo_hz=rate_hz, rt_priority=RUN.rt_priority, extra=RUN.server_args()) as srv:
             t = open_serial(srv.url)
             try:
                 yield t
             finally:
                 t.close()
+                LATENESS_NOTES.append(f"raw {name} {rate_hz:g} Hz: {_server_lateness(srv)}")
     elif name == "usb-emulated":
         t = open_usb("usb://1209:0001", backend=EmulatedUsbBackend(PacedEchoDevice(rate_hz)))
         try:
@@ -210,14 +347,33 @@ def paced_link(name: str, rate_hz: float) -> Iterator[TransportBase]:
         raise ValueError(name)
 
 
+def _cpu_stat() -> list[int]:
+    """The machine's CPU time counters (jiffies): user nice system idle iowait irq softirq steal."""
+    try:
+        with open("/proc/stat") as f:
+            return [int(x) for x in f.readline().split()[1:9]]
+    except (OSError, ValueError):
+        return [0] * 8
+
+
+def _busy_text(a: list[int], b: list[int]) -> str:
+    d = [y - x for x, y in zip(a, b)]
+    total = sum(d) or 1
+    return f"machine during the run: busy {100 * (total - d[3] - d[4]) / total:.0f} %, steal {100 * d[7] / total:.2f} %"
+
+
 def search_rate(run: Callable[[float], PacedResult], label: str, ladder: tuple[int, ...] = RATE_LADDER_HZ) -> float:
     """Climb the rate ladder until a run misses 0.1 % or more; return the highest rate that passed."""
     best = 0.0
     for rate in ladder:
+        st0 = _cpu_stat()
         res = run(rate)
+        st1 = _cpu_stat()
         verdict = "ok" if res.ok else "FAIL"
+        note = LATENESS_NOTES[-1].split(": ", 1)[-1] if LATENESS_NOTES else ""
         print(f"    {label:13s} {rate:6d} Hz: {res.misses:6d} misses / {res.ticks:7d} ticks "
-              f"({100 * res.miss_fraction:6.3f} %) {verdict}", flush=True)
+              f"({100 * res.miss_fraction:6.3f} %) {verdict}  {_busy_text(st0, st1)}\n"
+              f"    {'':13s} device {note}", flush=True)
         if not res.ok:
             break
         best = rate
@@ -255,8 +411,8 @@ def _servo_config(rate_hz: int) -> object:
 
 
 @contextmanager
-def servo_bridge(name: str, realtime: bool, seed: int = 1, rt_priority: int | None = None) -> Iterator[object]:
-    """An open Bridge to the emulated firmware over the named transport."""
+def servo_bridge(name: str, realtime: bool, seed: int = 1) -> Iterator[tuple[object, object]]:
+    """An open Bridge to the emulated firmware over the named transport, and the server handle (or None)."""
     from piezo_hil.hal import open_bridge
 
     rt = "1" if realtime else "0"
@@ -265,21 +421,23 @@ def servo_bridge(name: str, realtime: bool, seed: int = 1, rt_priority: int | No
         url = f"twin+framed://?seed={seed}&realtime=1" if realtime else f"twin://?seed={seed}"
         b = open_bridge(url)
         try:
-            yield b
+            yield b, None
         finally:
             b.close()
     elif name in ("pty", "socket"):
         serve = serve_pty if name == "pty" else serve_tcp
-        with serve(seed=seed, realtime=realtime, rt_priority=rt_priority) as srv:
+        with serve(seed=seed, realtime=realtime, rt_priority=RUN.rt_priority, extra=RUN.server_args()) as srv:
             b = open_bridge(srv.url)
             try:
-                yield b
+                yield b, srv
             finally:
                 b.close()
+                if realtime:
+                    LATENESS_NOTES.append(f"servo {name}: {_server_lateness(srv)}")
     elif name == "usb-emulated":
         b = open_bridge(f"usb://1209:0001?emulated=1&seed={seed}&realtime={rt}")
         try:
-            yield b
+            yield b, None
         finally:
             b.close()
     else:
@@ -328,34 +486,70 @@ def twin_step_cost_s(n: int = 20000) -> float:
     return Figures(n, 1.0, lat).pct(50)
 
 
-def bench_servo_lockstep(seconds: float, raw: dict[str, Figures]) -> dict[str, Figures]:
-    print(f"\nSERVO, lockstep (virtual time at {SERVO_RATE_LOCKSTEP_HZ} Hz): closed-loop servo_step round trips, "
-          f"{seconds:g} s each, beside the raw rate of the same link")
-    out: dict[str, Figures] = {}
-    for name in TRANSPORTS:
-        with servo_bridge(name, realtime=False) as b:
-            b.configure(_servo_config(SERVO_RATE_LOCKSTEP_HZ))  # type: ignore[attr-defined]
-            b.arm()  # type: ignore[attr-defined]
-            _servo_loop(b, 0.2)  # warm up
+def servo_once(name: str, seconds: float) -> tuple[Figures, CpuSplit]:
+    """One lockstep servo run over a fresh server, with the CPU split."""
+    with servo_bridge(name, realtime=False) as (b, srv):
+        b.configure(_servo_config(SERVO_RATE_LOCKSTEP_HZ))  # type: ignore[attr-defined]
+        b.arm()  # type: ignore[attr-defined]
+        _servo_loop(b, 0.2)  # warm up
+        n: list[int] = [0]
+        wall: list[float] = [0.0]
+        cs: list[CpuSplit] = []
+        with cpu_split(n, wall, _pid(srv), cs):
             fig, _, _ = _servo_loop(b, seconds)
-            b.disarm()  # type: ignore[attr-defined]
-        out[name] = fig
-        ratio = fig.rate_hz / raw[name].rate_hz if name in raw else math.nan
-        per_tick_us = 1e6 / fig.rate_hz
+            n[0], wall[0] = fig.n, fig.seconds
+        b.disarm()  # type: ignore[attr-defined]
+    return fig, cs[0]
+
+
+def _median_fig(figs: list[Figures]) -> Figures:
+    return sorted(figs, key=lambda f: f.rate_hz)[len(figs) // 2]
+
+
+def bench_servo_lockstep(seconds: float, raw: dict[str, Figures], rounds: int) -> dict[str, tuple[Figures, Figures]]:
+    """Lockstep servo beside the raw echo of the same link, in alternating rounds (median of each)."""
+    print(f"\nSERVO, lockstep (virtual time at {SERVO_RATE_LOCKSTEP_HZ} Hz): closed-loop servo_step round trips, "
+          f"{seconds:g} s each, {rounds} rounds alternating raw and servo on the same link (median round shown)")
+    out: dict[str, tuple[Figures, Figures]] = {}
+    for name in TRANSPORTS:
+        if name in ("pty", "socket"):
+            raws: list[Figures] = []
+            servos: list[Figures] = []
+            splits: list[tuple[CpuSplit, CpuSplit]] = []
+            for _ in range(rounds):
+                rf, rcs = raw_once(name, seconds)
+                sf, scs = servo_once(name, seconds)
+                raws.append(rf)
+                servos.append(sf)
+                splits.append((rcs, scs))
+            rfig, fig = _median_fig(raws), _median_fig(servos)
+            ratios = sorted(sv.rate_hz / rw.rate_hz for rw, sv in zip(raws, servos))
+            rcs, scs = splits[servos.index(fig)]
+        else:
+            fig, scs = servo_once(name, seconds)
+            rfig, rcs = raw[name], None
+            ratios = [fig.rate_hz / rfig.rate_hz]
+        out[name] = (rfig, fig)
+        ratio = fig.rate_hz / rfig.rate_hz
         extra = ""
         if name == "in-process":
             phys_us = twin_step_cost_s() * 1e6
             tick_us = fig.pct(50) * 1e6
             OVERHEAD_US["in-process"] = tick_us - phys_us
             extra = (f"  median tick {tick_us:.1f} µs = twin physics {phys_us:.1f} µs + HAL/firmware "
-                     f"{tick_us - phys_us:.1f} µs (mean {per_tick_us:.1f} µs)")
-        print(f"  {name:13s} {fig.row()}  {100 * ratio:5.1f} % of raw{extra}", flush=True)
+                     f"{tick_us - phys_us:.1f} µs (mean {1e6 / fig.rate_hz:.1f} µs)")
+        print(f"  {name:13s} servo {fig.row()}  {100 * ratio:5.1f} % of raw{extra}", flush=True)
+        if name in ("pty", "socket"):
+            print(f"  {'':13s} raw   {rfig.row()}")
+            print(f"  {'':13s} servo/raw per round: " + ", ".join(f"{100 * r:.0f} %" for r in ratios))
+            print(f"  {'':13s} raw   {rcs.text()}")  # type: ignore[union-attr]
+            print(f"  {'':13s} servo {scs.text()}")
     return out
 
 
-def servo_realtime(name: str, rate_hz: int, seconds: float, rt_priority: int | None = None) -> PacedResult:
+def servo_realtime(name: str, rate_hz: int, seconds: float) -> PacedResult:
     """Run the servo in real-time mode at ``rate_hz`` for ``seconds``; misses from the firmware's counter."""
-    with servo_bridge(name, realtime=True, rt_priority=rt_priority) as b:
+    with servo_bridge(name, realtime=True) as (b, _srv):
         b.configure(_servo_config(rate_hz))  # type: ignore[attr-defined]
         b.arm()  # type: ignore[attr-defined]
         st0 = b.status()  # type: ignore[attr-defined]
@@ -367,22 +561,24 @@ def servo_realtime(name: str, rate_hz: int, seconds: float, rt_priority: int | N
     return PacedResult(rate_hz, ticks, misses, fig.lat_s)
 
 
-def bench_servo_realtime(seconds: float, rate_hz: int, rt_priority: int | None) -> None:
+def bench_servo_realtime(seconds: float, rate_hz: int) -> None:
     print(f"\nSERVO, real-time (wall-clock ticks at {rate_hz} Hz), {seconds:g} s each: answered ticks per second, "
           "servo_step duration (mostly the wait for the next tick), deadline misses")
     for name in TRANSPORTS:
-        res = servo_realtime(name, rate_hz, seconds, rt_priority)
+        LATENESS_NOTES.clear()
+        res = servo_realtime(name, rate_hz, seconds)
         fig = Figures(len(res.lat_s), seconds, res.lat_s)
-        print(f"  {name:13s} {fig.row()}  misses {res.misses}/{res.ticks} ({100 * res.miss_fraction:.3f} %)",
-              flush=True)
+        note = LATENESS_NOTES[-1].split(": ", 1)[-1] if LATENESS_NOTES else ""
+        print(f"  {name:13s} {fig.row()}  misses {res.misses}/{res.ticks} ({100 * res.miss_fraction:.3f} %)"
+              + (f"\n  {'':13s} device {note}" if note else ""), flush=True)
 
 
-def bench_servo_search(seconds: float, names: tuple[str, ...], rt_priority: int | None) -> dict[str, float]:
+def bench_servo_search(seconds: float, names: tuple[str, ...]) -> dict[str, float]:
     print(f"\nSERVO real-time search: highest rate running {seconds:g} s with deadline misses < "
           f"{100 * MISS_LIMIT:g} % (firmware's counter)")
     out: dict[str, float] = {}
     for name in names:
-        out[name] = search_rate(lambda rate, name=name: servo_realtime(name, rate, seconds, rt_priority), name,
+        out[name] = search_rate(lambda rate, name=name: servo_realtime(name, rate, seconds), name,
                                 SERVO_LADDER_HZ)
         print(f"  {name:13s} highest servo rate with < 0.1 % misses: {_rate_text(out[name], SERVO_LADDER_HZ)}",
               flush=True)
@@ -400,7 +596,11 @@ def _bridge_available() -> Callable[..., object] | None:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=3.0, help="length of each throughput run (s)")
+    ap.add_argument("--rounds", type=int, default=3,
+                    help="lockstep pty/socket: alternating raw/servo rounds, the median is reported")
     ap.add_argument("--raw-only", action="store_true", help="only the raw link baseline")
+    ap.add_argument("--lockstep-only", action="store_true", help="only the raw baseline and the lockstep servo")
+    ap.add_argument("--realtime-only", action="store_true", help="only the real-time runs and searches")
     ap.add_argument("--quick", action="store_true", help="1 s runs and 2 s real-time search steps")
     ap.add_argument("--search-seconds", type=float, default=10.0, help="length of each real-time search run (s)")
     ap.add_argument("--no-search", action="store_true", help="skip the rate searches")
@@ -408,34 +608,53 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--rt", type=int, default=None, metavar="PRIO",
                     help="run the host loop and the servers under SCHED_FIFO PRIO, as a real-time bench would "
                          "(needs root or CAP_SYS_NICE)")
+    ap.add_argument("--pin", action="store_true", help="pin the host to CPU 0 and the servers to CPU 1")
+    ap.add_argument("--gc-off", action="store_true", help="freeze the heap and disable gc in host and servers")
+    ap.add_argument("--spin-us", type=float, default=0.0, metavar="US",
+                    help="servers poll without sleeping for the last US µs before each real-time tick")
+    ap.add_argument("--best", action="store_true",
+                    help="the documented real-time settings: --rt 10 --pin --gc-off --spin-us 300")
     args = ap.parse_args(argv)
+    if args.best:
+        args.rt = 10 if args.rt is None else args.rt
+        args.pin, args.gc_off = True, True
+        args.spin_us = args.spin_us or 300.0
     seconds = 1.0 if args.quick else args.seconds
     print(f"bench_bridge on {platform.node()} ({os.cpu_count()} cores, Python {platform.python_version()}), "
           f"load average {os.getloadavg()[0]:.2f}: figures are noisy when the machine is shared")
-    if args.rt is not None:
-        from firmware_sim.__main__ import set_realtime_priority
+    from piezo_hil.hal.rt import apply_realtime
 
-        why = set_realtime_priority(args.rt)
-        print(f"host loop under SCHED_FIFO {args.rt}" + (f": FAILED ({why})" if why else "; servers too"))
+    RUN.rt_priority, RUN.pin, RUN.gc_off, RUN.spin_us = args.rt, args.pin, args.gc_off, args.spin_us
+    host = apply_realtime(cpu=0 if args.pin else None, fifo_priority=args.rt, gc_off=args.gc_off,
+                          timer_slack_ns=1)
+    print(f"host: {host.describe()}; servers: {' '.join(RUN.server_args()) or 'default options'}"
+          + (f", SCHED_FIFO {args.rt}" if args.rt is not None else ""))
     search_s = 2.0 if args.quick else args.search_seconds
-    raw = bench_raw(seconds)
-    if not args.no_search:
+    want_lock = not args.realtime_only
+    want_rt = not (args.lockstep_only or args.raw_only)
+    raw = bench_raw(seconds) if want_lock else {}
+    if want_rt and not args.no_search:
         bench_raw_paced(search_s, ("pty", "socket"))
     if args.raw_only:
         return 0
     if _bridge_available() is None:
         print("\nSERVO: the Bridge (piezo_hil.hal.open_bridge) is not available in this tree; raw baseline only")
         return 0
-    servo = bench_servo_lockstep(seconds, raw)
-    bench_servo_realtime(seconds, args.rt_rate, args.rt)
-    best = bench_servo_search(search_s, ("pty", "socket"), args.rt) if not args.no_search else {}
+    servo = bench_servo_lockstep(seconds, raw, max(1, args.rounds)) if want_lock else {}
+    if want_rt:
+        bench_servo_realtime(seconds, args.rt_rate)
+    best = bench_servo_search(search_s, ("pty", "socket")) if want_rt and not args.no_search else {}
     print("\nAGAINST THE GOALS (issue 3)")
-    overhead_us = OVERHEAD_US["in-process"]
-    print(f"  in-process protocol+HAL overhead per tick <= 10 µs: about {overhead_us:.1f} µs (median tick minus "
-          f"median twin.step; scripts/bench_protocol.py measures it more carefully)")
+    if "in-process" in OVERHEAD_US:
+        overhead_us = OVERHEAD_US["in-process"]
+        print(f"  in-process protocol+HAL overhead per tick <= 10 µs: about {overhead_us:.1f} µs (median tick minus "
+              f"median twin.step; scripts/bench_protocol.py measures it more carefully)")
     for name in ("pty", "socket"):
-        ratio = servo[name].rate_hz / raw[name].rate_hz
-        print(f"  {name:6s} lockstep servo >= 50 % of raw: {100 * ratio:.0f} % ({'met' if ratio >= 0.5 else 'NOT met'})")
+        if name in servo:
+            rfig, sfig = servo[name]
+            ratio = sfig.rate_hz / rfig.rate_hz
+            print(f"  {name:6s} lockstep servo >= 50 % of raw: {100 * ratio:.0f} % "
+                  f"({sfig.rate_hz:.0f}/s vs raw {rfig.rate_hz:.0f}/s; {'met' if ratio >= 0.5 else 'NOT met'})")
     for name, rate in best.items():
         print(f"  {name:6s} real-time >= 2 kHz for {search_s:g} s with < 0.1 % misses: {_rate_text(rate, SERVO_LADDER_HZ)} "
               f"({'met' if rate >= 2000 else 'NOT met'})")

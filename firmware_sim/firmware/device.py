@@ -11,6 +11,7 @@ from typing import Any
 
 import numpy as np
 
+from piezo_hil.protocol import fast
 from piezo_hil.protocol import messages as m
 from piezo_hil.protocol.framing import FrameDecoder, encode_frame
 from piezo_hil.protocol.messages import Err, Fault, Msg
@@ -21,6 +22,10 @@ _SAMPLE = m.SAMPLE.pack
 _SAMPLE_T = m.SAMPLE_TRUTH.pack
 _SERVO_OUT = m.SERVO_OUT.unpack
 _ACK = m.ACK.pack
+_SERVO_OUT_WIRE = fast.SERVO_OUT_WIRE
+_dec_servo_out = fast.decode_servo_out
+_enc_sample = fast.encode_sample
+_enc_sample_t = fast.encode_sample_truth
 _REQUESTS = frozenset(int(t) for t in m.REQUEST_SIZES)
 
 
@@ -36,6 +41,10 @@ class FramedDevice:
     # ---------------------------------------------------------------- ByteDevice
     def receive(self, data: bytes, now_s: float) -> bytes:
         core = self.core
+        if len(data) == _SERVO_OUT_WIRE and self.decoder.idle:
+            so = _dec_servo_out(data)
+            if so is not None:
+                return self._servo_fast(so, now_s)
         out: list[bytes] = []
         if core.realtime:
             core.advance(now_s)      # ticks that fell due before these bytes arrived
@@ -52,6 +61,38 @@ class FramedDevice:
         self._sync_bad()
         self._drain(out)
         return b"".join(out)
+
+    def _servo_fast(self, so: tuple[int, int, int], now_s: float) -> bytes:
+        """One good SERVO_OUT frame alone (the per-tick case): the same rules as ``_handle``."""
+        core = self.core
+        seq, tick32, code = so
+        out = b""
+        if core.realtime:
+            core.advance(now_s)      # ticks that fell due before these bytes arrived
+            if core.outbox:
+                parts: list[bytes] = []
+                self._drain(parts)
+                out = b"".join(parts)
+        self.decoder.counts.good += 1
+        core.touch(now_s)
+        try:
+            smp = core.servo_out(self._unwrap(tick32), code, now_s)
+            if smp is not None:
+                tick, adc, applied, flags, truth = smp
+                if core._truth_on:
+                    out += _enc_sample_t(seq, tick & 0xFFFFFFFF, adc, applied, flags, truth)
+                else:
+                    out += _enc_sample(seq, tick & 0xFFFFFFFF, adc, applied, flags)
+        except DeviceError as e:
+            out += self._error(seq, Msg.SERVO_OUT, e.code, e.detail)
+        except Exception:            # a firmware bug must not take the device down: go safe
+            core.go_fault(Fault.INTERNAL, Msg.SERVO_OUT, now_s)
+            out += self._error(seq, Msg.SERVO_OUT, Err.FAULTED, int(Fault.INTERNAL))
+        if core.outbox:
+            parts = [out]
+            self._drain(parts)
+            out = b"".join(parts)
+        return out
 
     def poll(self, now_s: float) -> bytes:
         self.core.advance(now_s)

@@ -10,22 +10,37 @@ from __future__ import annotations
 import math
 import struct
 import time
+import zlib
 from collections import deque
 from typing import Any, Callable, Protocol, Sequence
 
 import numpy as np
 
 from piezo_hil.errors import BridgeConnectionError, BridgeTimeoutError, ProtocolError
+from piezo_hil.protocol import fast
 from piezo_hil.protocol import messages as m
 from piezo_hil.protocol.framing import PROTOCOL_VERSION, Frame, FrameDecoder, encode_frame
 from piezo_hil.protocol.messages import Cap, DeviceInfo, Msg, StreamFlag, WireConfig
 
 from .base import BlockReplyArrays, device_error, fault_error
 
-_SERVO_OUT = m.SERVO_OUT.pack
 _SAMPLE = m.SAMPLE.unpack
 _SAMPLE_T = m.SAMPLE_TRUTH.unpack
 _NAN = float("nan")
+# servo hot path (piezo_hil.protocol.fast): same bytes as encode_frame / FrameDecoder
+_enc_servo_out = fast.encode_servo_out
+_cobs_raw = fast.cobs_decode_raw
+_crc32 = zlib.crc32
+_RESIDUE = fast.CRC_RESIDUE
+_SAMPLE_WIRE = fast.SAMPLE_WIRE
+_SAMPLE_TRUTH_WIRE = fast.SAMPLE_TRUTH_WIRE
+_SAMPLE_PACKET = fast.SAMPLE_PACKET.unpack
+_SAMPLE_T_PACKET = fast.SAMPLE_TRUTH_PACKET.unpack
+_SAMPLE_SIZE = fast.SAMPLE_PACKET.size
+_SAMPLE_TRUTH_SIZE = fast.SAMPLE_TRUTH_PACKET.size
+_T_SAMPLE = int(Msg.SAMPLE)
+_N_SAMPLE = m.SAMPLE.size
+_N_SAMPLE_T = m.SAMPLE_TRUTH.size
 
 
 def _decoded(fn: Callable[[bytes], Any], payload: bytes, what: str) -> Any:
@@ -267,8 +282,28 @@ class FramedLink:
         return self._decode_sample(fr.payload, self._tick_ref)
 
     def servo_out(self, tick: int, code: int) -> tuple[int, int, int, int, float]:
-        seq = self._send(Msg.SERVO_OUT, _SERVO_OUT(tick & 0xFFFFFFFF, code), "servo_step")
+        seq = self._seq
+        self._seq = (seq + 1) & 0xFF
+        t = self.t
+        try:
+            t.write(_enc_servo_out(seq, tick & 0xFFFFFFFF, code))
+        except BridgeConnectionError as e:
+            raise BridgeConnectionError(self._lost_text("servo_step", str(e))) from e
         deadline = time.monotonic() + self.timeout_s
+        if not self._frames and self.dec.idle:
+            # the usual case: one read brings exactly one whole SAMPLE (fixed size on the wire);
+            # anything else goes to the general decoder below, which counts what is wrong
+            try:
+                data = t.read(self.timeout_s)
+            except BridgeConnectionError as e:
+                raise BridgeConnectionError(self._lost_text("servo_step", str(e))) from e
+            s = self._fast_sample(data, tick)
+            if s is not None:
+                if self.realtime:
+                    return self._newest(s, seq)
+                return s
+            if data:
+                self._frames.extend(self.dec.feed(data))
         while True:
             fr = self._next(deadline, "servo_step")
             if fr.msg_type == Msg.SAMPLE:
@@ -279,14 +314,49 @@ class FramedLink:
                 continue
             self._other(fr, seq, "servo_step", True)
         if self.realtime:
-            # the host fell behind if several samples queued up: answer the newest
-            data = self.t.read(0.0)
-            if data:
-                self._frames.extend(self.dec.feed(data))
-            while self._frames:
-                fr = self._frames.popleft()
-                if fr.msg_type == Msg.SAMPLE:
-                    s = self._decode_sample(fr.payload, s[0])
-                else:
-                    self._other(fr, seq, "servo_step", True)
+            return self._newest(s, seq)
+        return s
+
+    def _fast_sample(self, data: bytes, tick: int) -> tuple[int, int, int, int, float] | None:
+        """``data`` as the SAMPLE after ``tick`` if it is exactly one good SAMPLE frame, else None."""
+        if self._truth:
+            if len(data) != _SAMPLE_TRUTH_WIRE:
+                return None
+            pkt = _cobs_raw(data[:-1]) if data[-1] == 0 else None
+            if pkt is None or len(pkt) != _SAMPLE_TRUTH_SIZE or _crc32(pkt) != _RESIDUE:
+                return None
+            mt, _seq, n, t32, adc, applied, flags, truth, _c = _SAMPLE_T_PACKET(pkt)
+            if mt != _T_SAMPLE or n != _N_SAMPLE_T:
+                return None
+        else:
+            if len(data) != _SAMPLE_WIRE:
+                return None
+            pkt = _cobs_raw(data[:-1]) if data[-1] == 0 else None
+            if pkt is None or len(pkt) != _SAMPLE_SIZE or _crc32(pkt) != _RESIDUE:
+                return None
+            mt, _seq, n, t32, adc, applied, flags, _c = _SAMPLE_PACKET(pkt)
+            if mt != _T_SAMPLE or n != _N_SAMPLE:
+                return None
+            truth = _NAN
+        d = (t32 - tick) & 0xFFFFFFFF            # _unwrap around the tick answered
+        full = tick + (d - 0x100000000 if d >= 0x80000000 else d)
+        if full <= tick:
+            return None                          # stale: the general path counts it
+        self.dec.counts.good += 1
+        self._tick_ref = full
+        if self._truth:
+            self._last_truth = truth
+        return (full, adc, applied, flags, truth)
+
+    def _newest(self, s: tuple[int, int, int, int, float], seq: int) -> tuple[int, int, int, int, float]:
+        """Real time: the host fell behind if several samples queued up; answer the newest."""
+        data = self.t.read(0.0)
+        if data:
+            self._frames.extend(self.dec.feed(data))
+        while self._frames:
+            fr = self._frames.popleft()
+            if fr.msg_type == Msg.SAMPLE:
+                s = self._decode_sample(fr.payload, s[0])
+            else:
+                self._other(fr, seq, "servo_step", True)
         return s

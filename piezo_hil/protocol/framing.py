@@ -233,6 +233,11 @@ class FrameDecoder:
                 continue
             self.counts.good += 1
 
+    @property
+    def idle(self) -> bool:
+        """No partial frame held: the next byte starts a new frame."""
+        return not self._buf and not self._discarding
+
     def _drop(self, reason: str) -> None:
         setattr(self.counts, reason, getattr(self.counts, reason) + 1)
         self.last_error = reason

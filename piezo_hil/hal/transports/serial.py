@@ -140,7 +140,15 @@ class SerialTransport(TransportBase):
         self._poll.register(self._fd, select.POLLIN | select.POLLPRI)
 
     def _write(self, data: bytes) -> None:
-        view = memoryview(data)
+        try:
+            n = os.write(self._fd, data)   # a frame fits the tty buffer: one call, the usual case
+        except BlockingIOError:
+            n = 0
+        except OSError as exc:
+            raise self._lost("write", describe_os_error(exc)) from exc
+        if n == len(data):
+            return
+        view = memoryview(data)[n:]
         deadline = time.monotonic() + self._write_timeout_s
         while view:
             try:
