@@ -21,6 +21,8 @@ def test_inspect_prints_the_twin_parameters(capsys: pytest.CaptureFixture[str]) 
         (["serve", "--pty", "--echo", "--rt-priority", "0"], "1..99"),
         (["serve", "--pty", "--paced-echo", "-5"], "> 0 Hz"),
         (["serve", "--echo"], "one of the arguments --pty --tcp is required"),
+        (["serve", "--pty", "--echo", "--pin", "999"], "this machine has CPUs 0.."),
+        (["serve", "--pty", "--echo", "--spin-us", "-1"], "0..100000 us"),
     ],
 )
 def test_bad_serve_arguments_are_refused_by_name(argv: list[str], message: str,
