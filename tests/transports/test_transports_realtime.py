@@ -50,7 +50,7 @@ def test_spinning_server_runs_the_paced_device_and_logs_its_lateness(serve) -> N
     assert seqs == sorted(seqs) and seqs[-1] - seqs[0] >= 19   # one sample per tick, in order
     (line,) = [ln for ln in logs if "poll lateness" in ln]
     n = int(line.split("poll lateness n=")[1].split()[0])
-    assert n >= 20                                # one record per due tick
+    assert n >= 10                                # one record per due poll (late ticks share one)
     assert "p99=" in line and "max=" in line
 
 
