@@ -60,6 +60,10 @@ def _cmd_serve(args: argparse.Namespace) -> int:
         if why is not None:
             print(f"firmware_sim serve: cannot run SCHED_FIFO {args.rt_priority} ({why}); "
                   "serving at normal priority", file=sys.stderr, flush=True)
+    import gc
+
+    gc.collect()
+    gc.freeze()   # what is built so far (twin, firmware, numpy, scipy) is never scanned again
     settings = apply_realtime(cpu=args.pin, gc_off=args.gc_off,
                               timer_slack_ns=1 if args.realtime or args.paced_echo is not None else None)
     print(f"firmware_sim serve: {settings.describe()}; spin {args.spin_us:g} us", file=sys.stderr, flush=True)

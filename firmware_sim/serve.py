@@ -119,8 +119,9 @@ class _Pump:
         def pct(q: float) -> float:
             return lat[min(n - 1, int(q * n))] * 1e6
 
+        over = [sum(1 for x in lat if x > lim) for lim in (250e-6, 500e-6, 1e-3)]
         return (f"poll lateness n={n} p50={pct(0.5):.1f} p99={pct(0.99):.1f} p99.9={pct(0.999):.1f} "
-                f"max={lat[-1] * 1e6:.1f} us")
+                f"max={lat[-1] * 1e6:.1f} us; late >0.25/0.5/1 ms: {over[0]}/{over[1]}/{over[2]}")
 
     def _interval(self) -> float:
         dt = float(self.device.poll_interval_s())
