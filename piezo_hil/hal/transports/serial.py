@@ -203,20 +203,39 @@ class SocketTransport(TransportBase):
         self._sock = sock
         # pyserial leaves Nagle on: a frame written after a small one would wait ~40 ms.
         sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-        sock.settimeout(write_timeout_s)  # sendall blocks at most this long
+        # non-blocking: one send/recv system call each; a socket with a timeout would poll
+        # before every call, and we poll ourselves (reads) or only when the buffer is full (writes)
+        sock.setblocking(False)
         self._write_timeout_s = write_timeout_s
         self._poll = select.poll()
         self._poll.register(sock.fileno(), select.POLLIN | select.POLLPRI)
 
     def _write(self, data: bytes) -> None:
+        sock = self._sock
         try:
-            self._sock.sendall(data)
-        except TimeoutError as exc:
-            raise BridgeTimeoutError(
-                f"socket link {self.url}: the server took no data for {self._write_timeout_s:g} s"
-            ) from exc
+            n = sock.send(data)            # a frame fits the socket buffer: one call, the usual case
+        except BlockingIOError:
+            n = 0
         except OSError as exc:
             raise self._lost("write", describe_os_error(exc)) from exc
+        if n == len(data):
+            return
+        view = memoryview(data)[n:]
+        deadline = time.monotonic() + self._write_timeout_s
+        while view:
+            left = deadline - time.monotonic()
+            if left <= 0:
+                raise BridgeTimeoutError(
+                    f"socket link {self.url}: the server took no data for {self._write_timeout_s:g} s "
+                    f"({len(view)} of {len(data)} bytes unsent)"
+                )
+            select.select([], [sock], [], left)
+            try:
+                view = view[sock.send(view):]
+            except BlockingIOError:
+                pass
+            except OSError as exc:
+                raise self._lost("write", describe_os_error(exc)) from exc
 
     def _read(self, timeout_s: float) -> bytes:
         try:
