@@ -83,6 +83,7 @@ class _Pump:
         self.log = log
         self.out = bytearray()
         self.spin_s = spin_s
+        self.last_input_s = -math.inf
         self.next_poll_s = time.monotonic() + self._interval()
         self.lateness = array("d")   # s by which each due poll (a real-time tick) ran late
 
@@ -91,19 +92,34 @@ class _Pump:
 
         With ``spin_s`` > 0 the last ``spin_s`` before a poll is spent polling the descriptors
         without sleeping, so the poll runs on time even when waking from a sleep would be late
-        (a real-time tick), and input that arrives just before it is read before it.
+        (a real-time tick), and input that arrives just before it is read before it; and so is
+        the first ``spin_s`` after each input, when the host's next frame is likely to follow
+        at once (lockstep servo), so that answering it costs no wake-up.
         """
         now = time.monotonic()
         wait = self.wait_s(now)
         spin = self.spin_s
-        if spin <= 0.0 or wait >= _MAX_WAIT_S or wlist:
+        if spin <= 0.0 or wlist:
+            return select.select(rlist, wlist, [], wait)[0]
+        clock = time.monotonic
+        if now - self.last_input_s < spin:
+            # just answered the host: its next request is likely within spin_s (lockstep servo)
+            until = min(self.last_input_s + spin, self.next_poll_s)
+            while True:
+                readable = select.select(rlist, wlist, [], 0.0)[0]
+                if readable:
+                    return readable
+                now = clock()
+                if now >= until:
+                    break
+            wait = self.wait_s(now)
+        if wait >= _MAX_WAIT_S:
             return select.select(rlist, wlist, [], wait)[0]
         if wait > spin:
             readable = select.select(rlist, wlist, [], wait - spin)[0]
             if readable:
                 return readable
         due = self.next_poll_s
-        clock = time.monotonic
         while True:
             readable = select.select(rlist, wlist, [], 0.0)[0]
             if readable or clock() >= due:
@@ -144,6 +160,7 @@ class _Pump:
             self.log(f"host does not read: dropped {drop} bytes of output")
 
     def receive(self, data: bytes, now_s: float, connected: bool = True) -> None:
+        self.last_input_s = now_s
         self.stats.bytes_in += len(data)
         self._queue(self.device.receive(data, now_s), connected)
         self.next_poll_s = now_s + self._interval()

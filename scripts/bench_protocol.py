@@ -9,7 +9,8 @@ Prints, measured in the same process one after the other:
 * servo_step through twin:// (firmware state machine, no framing) and through twin+framed://
   (COBS/CRC framing both ways, the firmware's byte layer, the host decoder);
 * the overhead = backend − twin.step, per tick (goal: ≤ 10 µs for twin://);
-* the codec alone: encode + decode of one SERVO_OUT and one SAMPLE frame;
+* the codec alone: encode + decode of one SERVO_OUT and one SAMPLE frame, through the general
+  framing and through the servo fast path (``piezo_hil.protocol.fast``) the HAL and firmware use;
 * open-loop stream throughput (samples/s) for both.
 
 Nothing is asserted; on a shared machine the figures move from run to run.
@@ -140,6 +141,24 @@ def codec_us(n: int) -> float:
     return per_tick_us(run, n)
 
 
+def fast_codec_us(n: int) -> float:
+    """The same two frames through the servo hot path (piezo_hil.protocol.fast), as host and firmware use it."""
+    from piezo_hil.protocol import fast
+
+    enc_out, dec_out, enc_s = fast.encode_servo_out, fast.decode_servo_out, fast.encode_sample
+    unpack_s, residue, crc = fast.SAMPLE_PACKET.unpack, fast.CRC_RESIDUE, __import__("zlib").crc32
+    raw = fast.cobs_decode_raw
+
+    def run(k: int) -> None:
+        for i in range(k):
+            dec_out(enc_out(i & 0xFF, i, 20000))
+            f2 = enc_s(i & 0xFF, i + 1, 33000, 20000, 0)
+            pkt = raw(f2[:-1])
+            if pkt is not None and crc(pkt) == residue:
+                unpack_s(pkt)
+    return per_tick_us(run, n)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--ticks", type=int, default=20_000)
@@ -161,7 +180,8 @@ def main() -> None:
         f = null_servo(True, n, truth)
         print(f"  with a no-cost plant ({'with' if truth else 'without'} true position): protocol + HAL per tick: "
               f"twin:// {d:.2f} µs, twin+framed:// {f:.2f} µs")
-    print(f"  codec alone (encode+decode SERVO_OUT and SAMPLE): {codec_us(n):.2f} µs")
+    print(f"  codec alone (encode+decode SERVO_OUT and SAMPLE): general framing {codec_us(n):.2f} µs, "
+          f"servo fast path {fast_codec_us(n):.2f} µs")
     for url in ("twin://", "twin+framed://"):
         rates = [stream_rate(url, 100_000) for _ in range(3)]
         print(f"  stream {url:15s} {statistics.median(rates) / 1e3:8.1f} k samples/s (100k samples, CPU time, median of 3)")
