@@ -585,6 +585,47 @@ def bench_servo_search(seconds: float, names: tuple[str, ...]) -> dict[str, floa
     return out
 
 
+def timer_lateness(seconds: float, period_s: float, spin_s: float) -> list[float]:
+    """How late a bare periodic loop in this process wakes: select() sleep, optionally a spin at the end."""
+    import select as _select
+
+    clock = time.monotonic
+    nxt = clock() + period_s
+    end = nxt + seconds
+    late: list[float] = []
+    while nxt < end:
+        w = nxt - clock() - spin_s
+        if w > 0:
+            _select.select([], [], [], w)
+        while spin_s > 0 and clock() < nxt:
+            pass
+        now = clock()
+        late.append(now - nxt)
+        nxt += period_s
+        while nxt < now:
+            nxt += period_s
+    return late
+
+
+def bench_timer(seconds: float, period_s: float = 500e-6) -> None:
+    print(f"\nTIMER: wake-up lateness of a bare {1 / period_s:g} Hz loop in the host process (its settings above), "
+          f"{seconds:g} s each")
+    for spin_us in (0.0, 150.0):
+        a = _cpu_stat()
+        lat = sorted(timer_lateness(seconds, period_s, spin_us * 1e-6))
+        b = _cpu_stat()
+        n = len(lat)
+
+        def p(q: float) -> float:
+            return lat[min(n - 1, int(q * n))] * 1e6
+
+        over = sum(1 for x in lat if x > period_s)
+        how = "select() sleep" if spin_us == 0 else f"sleep, then spin the last {spin_us:g} µs"
+        print(f"  {how:34s} p50 {p(0.5):6.1f} µs  p99 {p(0.99):7.1f} µs  p99.9 {p(0.999):7.1f} µs  "
+              f"max {lat[-1] * 1e6:8.1f} µs; later than one period: {over}/{n} ({100 * over / n:.3f} %)  "
+              f"{_busy_text(a, b)}", flush=True)
+
+
 def _bridge_available() -> Callable[..., object] | None:
     try:
         from piezo_hil.hal import open_bridge  # type: ignore[attr-defined]
@@ -601,6 +642,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--raw-only", action="store_true", help="only the raw link baseline")
     ap.add_argument("--lockstep-only", action="store_true", help="only the raw baseline and the lockstep servo")
     ap.add_argument("--realtime-only", action="store_true", help="only the real-time runs and searches")
+    ap.add_argument("--timer-only", action="store_true", help="only the bare timer-loop lateness (no link)")
     ap.add_argument("--quick", action="store_true", help="1 s runs and 2 s real-time search steps")
     ap.add_argument("--search-seconds", type=float, default=10.0, help="length of each real-time search run (s)")
     ap.add_argument("--no-search", action="store_true", help="skip the rate searches")
@@ -630,6 +672,9 @@ def main(argv: list[str] | None = None) -> int:
     print(f"host: {host.describe()}; servers: {' '.join(RUN.server_args()) or 'default options'}"
           + (f", SCHED_FIFO {args.rt}" if args.rt is not None else ""))
     search_s = 2.0 if args.quick else args.search_seconds
+    bench_timer(2.0 if args.quick else 5.0)
+    if args.timer_only:
+        return 0
     want_lock = not args.realtime_only
     want_rt = not (args.lockstep_only or args.raw_only)
     raw = bench_raw(seconds) if want_lock else {}
