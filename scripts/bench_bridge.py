@@ -54,6 +54,13 @@ class RunSettings:
     pin: bool = False                # host on CPU 0, servers on CPU 1
     gc_off: bool = False             # gc frozen and off in host and servers
     spin_us: float = 0.0             # servers poll without sleeping this long before a real-time tick
+    host_spin_us: float = 0.0        # host transport polls this long without sleeping before each read
+
+    def url(self, url: str) -> str:
+        """A server's URL with the host transport's options."""
+        if self.host_spin_us <= 0:
+            return url
+        return f"{url}{'&' if '?' in url else '?'}spin_us={self.host_spin_us:g}"
 
     def server_args(self) -> list[str]:
         out: list[str] = []
@@ -211,7 +218,7 @@ def raw_link(name: str) -> Iterator[tuple[TransportBase, object]]:
     elif name in ("pty", "socket"):
         serve = serve_pty if name == "pty" else serve_tcp
         with serve(echo=True, rt_priority=RUN.rt_priority, extra=RUN.server_args()) as srv:
-            t = open_serial(srv.url)
+            t = open_serial(RUN.url(srv.url))
             try:
                 yield t, srv
             finally:
@@ -331,7 +338,7 @@ def paced_link(name: str, rate_hz: float) -> Iterator[TransportBase]:
     elif name in ("pty", "socket"):
         serve = serve_pty if name == "pty" else serve_tcp
         with serve(paced_echo_hz=rate_hz, rt_priority=RUN.rt_priority, extra=RUN.server_args()) as srv:
-            t = open_serial(srv.url)
+            t = open_serial(RUN.url(srv.url))
             try:
                 yield t
             finally:
@@ -427,7 +434,7 @@ def servo_bridge(name: str, realtime: bool, seed: int = 1) -> Iterator[tuple[obj
     elif name in ("pty", "socket"):
         serve = serve_pty if name == "pty" else serve_tcp
         with serve(seed=seed, realtime=realtime, rt_priority=RUN.rt_priority, extra=RUN.server_args()) as srv:
-            b = open_bridge(srv.url)
+            b = open_bridge(RUN.url(srv.url))
             try:
                 yield b, srv
             finally:
@@ -654,6 +661,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--gc-off", action="store_true", help="freeze the heap and disable gc in host and servers")
     ap.add_argument("--spin-us", type=float, default=0.0, metavar="US",
                     help="servers poll without sleeping for the last US µs before each real-time tick")
+    ap.add_argument("--host-spin-us", type=float, default=0.0, metavar="US",
+                    help="host transport polls without sleeping for up to US µs before each read (URL spin_us)")
     ap.add_argument("--best", action="store_true",
                     help="the documented real-time settings: --rt 10 --pin --gc-off --spin-us 300")
     args = ap.parse_args(argv)
@@ -667,9 +676,11 @@ def main(argv: list[str] | None = None) -> int:
     from piezo_hil.hal.rt import apply_realtime
 
     RUN.rt_priority, RUN.pin, RUN.gc_off, RUN.spin_us = args.rt, args.pin, args.gc_off, args.spin_us
+    RUN.host_spin_us = args.host_spin_us
     host = apply_realtime(cpu=0 if args.pin else None, fifo_priority=args.rt, gc_off=args.gc_off,
                           timer_slack_ns=1)
-    print(f"host: {host.describe()}; servers: {' '.join(RUN.server_args()) or 'default options'}"
+    print(f"host: {host.describe()}" + (f", transport spin_us={RUN.host_spin_us:g}" if RUN.host_spin_us else "")
+          + f"; servers: {' '.join(RUN.server_args()) or 'default options'}"
           + (f", SCHED_FIFO {args.rt}" if args.rt is not None else ""))
     search_s = 2.0 if args.quick else args.search_seconds
     bench_timer(2.0 if args.quick else 5.0)

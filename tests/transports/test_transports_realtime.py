@@ -71,3 +71,47 @@ def test_apply_realtime_pins_freezes_and_reports_what_failed() -> None:
         gc.unfreeze()
         if was_enabled:
             gc.enable()
+
+
+@pytest.mark.parametrize("serve", [serve_pty, serve_tcp], ids=["pty", "tcp"])
+def test_spinning_host_transport_reads_replies_and_still_sees_a_hang_up(serve) -> None:
+    from firmware_sim.echo import EchoDevice
+    from piezo_hil.errors import BridgeConnectionError
+
+    ready: list[str] = []
+    stop = threading.Event()
+    got = threading.Event()
+
+    def on_ready(where: object) -> None:
+        ready.append(f"serial://{where}" if isinstance(where, str) else f"socket://127.0.0.1:{where}")
+        got.set()
+
+    th = threading.Thread(target=serve, args=(EchoDevice(),), daemon=True,
+                          kwargs={"on_ready": on_ready, "stop": stop.is_set, "log": lambda m: None})
+    th.start()
+    assert got.wait(5.0)
+    t = open_serial(ready[0] + "?spin_us=300")
+    try:
+        assert t.spin_s == pytest.approx(3e-4)  # type: ignore[attr-defined]
+        for k in range(50):
+            t.write(bytes([k + 1]) * 16)
+            assert read_exactly(t, 16) == bytes([k + 1]) * 16
+        assert t.read(0.001) == b""            # nothing more: spin, then poll, then empty
+    finally:
+        stop.set()
+        th.join(5.0)
+    with pytest.raises(BridgeConnectionError):  # the server is gone: a lost link, spin or not
+        deadline = time.monotonic() + 5.0
+        while time.monotonic() < deadline:
+            t.write(b"x" * 16)
+            t.read(0.05)
+    t.close()
+
+
+@pytest.mark.parametrize("url", ["socket://127.0.0.1:1?spin_us=abc", "serial:///dev/null?spin_us=-5",
+                                 "loop://?spin_us=10"])
+def test_bad_spin_option_is_a_config_error_naming_it(url: str) -> None:
+    from piezo_hil.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="spin_us"):
+        open_serial(url)

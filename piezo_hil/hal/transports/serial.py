@@ -8,6 +8,10 @@ URLs this module opens:
 * any pyserial URL: ``socket://127.0.0.1:PORT`` (TCP, with TCP_NODELAY set here, because
   pyserial leaves Nagle's algorithm on), ``loop://``, ``rfc2217://host:port``, ``spy://...``.
 
+``spin_us=N`` in the query (native ports and ``socket://``): each read first polls for up to
+N µs without sleeping, so a reply that follows within that time costs no wake-up (lockstep servo
+on a core of its own); the default 0 sleeps in ``poll()`` at once.
+
 Reads wait on the port's file descriptor with ``select`` (no busy wait); a native port
 or a socket is read with one system call that takes whatever has arrived.
 """
@@ -73,8 +77,11 @@ def open_serial(url: str, *, write_timeout_s: float = _WRITE_TIMEOUT_S) -> Trans
     Query keys of the Bridge layer (``timeout``) are accepted and ignored here.
     """
     url = strip_bridge_options(url)
+    url, spin_s = _take_spin(url)
     if url.startswith("socket://"):
-        return _open_socket(url, write_timeout_s)
+        t = _open_socket(url, write_timeout_s)
+        t.spin_s = spin_s
+        return t
     scheme = urlsplit(url).scheme if "://" in url else ""
     if scheme in ("", "serial"):
         path, opts = _split_native(url)
@@ -87,16 +94,47 @@ def open_serial(url: str, *, write_timeout_s: float = _WRITE_TIMEOUT_S) -> Trans
         if hasattr(port, "fileno"):
             try:
                 port.fileno()
-                return SerialTransport(url, port, write_timeout_s)
+                st = SerialTransport(url, port, write_timeout_s)
+                st.spin_s = spin_s
+                return st
             except (AttributeError, NotImplementedError, serial.SerialException):
                 pass
+        if spin_s:
+            port.close()
+            raise ConfigError(f"{url}: spin_us needs a port with a file descriptor (a tty, a pty or socket://)")
         return PySerialTransport(url, port)
+    if spin_s:
+        raise ConfigError(f"{url}: spin_us applies to native ports and socket:// only")
     # any other pyserial URL handler (loop://, rfc2217://, spy://, alt://, ...)
     try:
         port = serial.serial_for_url(url, timeout=0, write_timeout=write_timeout_s)
     except (serial.SerialException, OSError, ValueError) as exc:
         raise BridgeConnectionError(_open_hint(url, exc)) from exc
     return PySerialTransport(url, port)
+
+
+def _take_spin(url: str) -> tuple[str, float]:
+    """Remove ``spin_us=N`` from the URL's query; returns (url without it, N µs as seconds).
+
+    ``spin_us``: after each write the transport polls for the reply without sleeping for up to
+    N µs before it waits in ``poll()``; a lockstep round trip shorter than that costs no wake-up.
+    """
+    base, sep, query = url.partition("?")
+    if not sep:
+        return url, 0.0
+    kept, spin = [], 0.0
+    for kv in query.split("&"):
+        key, _, value = kv.partition("=")
+        if key == "spin_us":
+            try:
+                spin = float(value)
+            except ValueError:
+                raise ConfigError(f"{url}: spin_us={value!r} is not a number") from None
+            if not 0.0 <= spin <= 100_000.0:
+                raise ConfigError(f"{url}: spin_us={value} outside 0..100000 µs")
+        elif kv:
+            kept.append(kv)
+    return (f"{base}?{'&'.join(kept)}" if kept else base), spin * 1e-6
 
 
 def _open_hint(url: str, exc: BaseException) -> str:
@@ -130,6 +168,7 @@ class SerialTransport(TransportBase):
     """A native port (a tty or a pty) read and written through its file descriptor."""
 
     kind = "serial"
+    spin_s = 0.0   # s to poll without sleeping before each blocking read (URL option spin_us)
 
     def __init__(self, url: str, port: serial.SerialBase, write_timeout_s: float) -> None:
         super().__init__(url)
@@ -168,6 +207,23 @@ class SerialTransport(TransportBase):
                 select.select([], [self._fd], [], left)
 
     def _read(self, timeout_s: float) -> bytes:
+        if self.spin_s > 0.0 and timeout_s > 0.0:
+            fd, clock = self._fd, time.monotonic
+            end = clock() + min(self.spin_s, timeout_s)
+            while True:
+                try:
+                    data = os.read(fd, _READ_CHUNK)
+                except BlockingIOError:
+                    data = b""
+                except OSError as exc:
+                    raise self._lost("read", describe_os_error(exc)) from exc
+                if data:
+                    return data
+                # a raw tty with VMIN=0 answers "nothing yet" with 0 bytes, not EAGAIN: a hang-up
+                # is told apart below, by poll() reporting the port readable with nothing to read
+                if clock() >= end:
+                    break
+            timeout_s = max(0.0, timeout_s - self.spin_s)
         try:
             events = self._poll.poll(timeout_s * 1000.0)
         except InterruptedError:
@@ -196,6 +252,7 @@ class SocketTransport(TransportBase):
     """``socket://host:port``: pyserial opens the TCP connection, we read and write the socket."""
 
     kind = "socket"
+    spin_s = 0.0   # as SerialTransport.spin_s
 
     def __init__(self, url: str, port: serial.SerialBase, sock: socket.socket, write_timeout_s: float) -> None:
         super().__init__(url)
@@ -238,6 +295,22 @@ class SocketTransport(TransportBase):
                 raise self._lost("write", describe_os_error(exc)) from exc
 
     def _read(self, timeout_s: float) -> bytes:
+        if self.spin_s > 0.0 and timeout_s > 0.0:
+            recv, clock = self._sock.recv, time.monotonic
+            end = clock() + min(self.spin_s, timeout_s)
+            while True:
+                try:
+                    data = recv(_READ_CHUNK)
+                except BlockingIOError:
+                    if clock() < end:
+                        continue
+                    break
+                except OSError as exc:
+                    raise self._lost("read", describe_os_error(exc)) from exc
+                if not data:
+                    raise self._lost("read", "socket disconnected (the server closed the connection or exited)")
+                return data
+            timeout_s = max(0.0, timeout_s - self.spin_s)
         try:
             events = self._poll.poll(timeout_s * 1000.0)
         except InterruptedError:
