@@ -109,15 +109,17 @@ class FramedLink:
         frames = self._frames
         while not frames:
             left = deadline - time.monotonic()
-            if left <= 0:
-                raise BridgeTimeoutError(f"{what}: no answer from the bridge within {self.timeout_s:g} s. "
-                                         + self._safety_note())
             try:
-                data = self.t.read(left)
+                # look once more even when the time is up: a reply that arrived while this
+                # process was not running is not late
+                data = self.t.read(left if left > 0 else 0.0)
             except BridgeConnectionError as e:
                 raise BridgeConnectionError(self._lost_text(what, str(e))) from e
             if data:
                 frames.extend(self.dec.feed(data))
+            if not frames and left <= 0:
+                raise BridgeTimeoutError(f"{what}: no answer from the bridge within {self.timeout_s:g} s. "
+                                         + self._safety_note())
         return frames.popleft()
 
     def _lost_text(self, what: str, why: str) -> str:
