@@ -98,8 +98,10 @@ class CpuSplit:
     def text(self) -> str:
         other = self.wall_us - self.host_us - (self.device_us if math.isfinite(self.device_us) else 0.0)
         dev = f"{self.device_us:5.1f}" if math.isfinite(self.device_us) else "    -"
-        return (f"per round trip: host CPU {self.host_us:5.1f} µs, device CPU {dev} µs, "
-                f"rest (kernel wake-ups, waiting) {other:5.1f} µs of {self.wall_us:5.1f} µs")
+        rest = (f"rest (kernel wake-ups, waiting) {other:5.1f} µs" if other >= 0 else
+                f"the two sides overlap by {-other:5.1f} µs (a socket send wakes the peer before it returns)")
+        return (f"per round trip: host CPU {self.host_us:5.1f} µs, device CPU {dev} µs, {rest}, "
+                f"of {self.wall_us:5.1f} µs wall clock")
 
 
 @contextmanager
