@@ -2,15 +2,25 @@
 """Bridge benchmark: servo round trips over every transport, beside the raw link they run on.
 
     PYTHONPATH=. python scripts/bench_bridge.py                 # everything (a few minutes)
+    PYTHONPATH=. python scripts/bench_bridge.py --best          # the documented real-time settings
     PYTHONPATH=. python scripts/bench_bridge.py --raw-only      # the raw baseline only
-    PYTHONPATH=. python scripts/bench_bridge.py --quick         # shorter runs, no 10 s search
+    PYTHONPATH=. python scripts/bench_bridge.py --lockstep-only --rt 10 --pin --gc-off
+    PYTHONPATH=. python scripts/bench_bridge.py --timer-only --rt 10   # a bare timer loop's lateness
+    PYTHONPATH=. python scripts/bench_bridge.py --quick         # shorter runs, 2 s search steps
+
+Process settings (host and servers alike): ``--rt PRIO`` (SCHED_FIFO), ``--pin`` (host CPU 0,
+servers CPU 1), ``--gc-off``, ``--spin-us`` (servers poll without sleeping before each tick and
+after each input), ``--host-spin-us`` (the host transport's ``spin_us``); ``--best`` is
+``--rt 10 --pin --gc-off --spin-us 300``. The raw baseline always runs with the same settings and
+the same host transport as the servo it is compared with.
 
 For each transport (in-process, pty, socket, emulated USB) it prints, in one run:
 
 * RAW: 16-byte request / 16-byte response round trips to an echo device over the same link,
   no protocol: the physical limit of that link on this machine;
 * SERVO (lockstep and real-time): closed-loop ``servo_step`` round trips per second through the
-  Bridge, with latency percentiles, and the ratio to the raw rate;
+  Bridge, with latency percentiles, the ratio to the raw rate (pty and socket: raw and servo runs
+  alternate, median of ``--rounds``), and the CPU each side spends per round trip;
 * REAL-TIME SEARCH (pty and socket): the highest servo rate that runs 10 s with deadline misses
   under 0.1 %.
 

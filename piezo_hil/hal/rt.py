@@ -13,7 +13,7 @@ bridge (``python -m firmware_sim serve --pin/--gc-off/--rt-priority``).
   ordinary processes cannot delay it;
 * ``gc_off``: ``gc.freeze()`` everything allocated so far and ``gc.disable()`` the collector;
   the servo path allocates only short-lived tuples, which reference counting frees, so the
-  heap does not grow (a long run that creates reference cycles would; see docs/protocol.md §11);
+  heap does not grow (a long run that creates reference cycles would);
 * ``timer_slack_ns``: the kernel may end a normal thread's sleep up to its timer slack late
   (50 µs by default); 1 ns makes ``select`` timeouts as punctual as the scheduler allows
   (SCHED_FIFO threads have no slack anyway).
