@@ -39,7 +39,7 @@ __all__ = ["ByteDevice", "serve_pty", "serve_tcp", "ServerStats"]
 _READ_CHUNK = 65536
 _MAX_PENDING = 4 * 1024 * 1024  # bytes held for a host that does not read; older output is dropped
 _MAX_WAIT_S = 0.5  # upper bound of one wait, so that `stop` is seen
-_MAX_LATENESS = 2_000_000  # poll lateness samples kept per session (16 MB)
+_MAX_LATENESS = 500_000  # poll lateness samples kept per session (4 MB; sorted once at link loss)
 
 
 @runtime_checkable
