@@ -11,7 +11,9 @@ Prints, measured in the same process one after the other:
 * the overhead = backend − twin.step, per tick (goal: ≤ 10 µs for twin://);
 * the codec alone: encode + decode of one SERVO_OUT and one SAMPLE frame, through the general
   framing and through the servo fast path (``piezo_hil.protocol.fast``) the HAL and firmware use;
-* open-loop stream throughput (samples/s) for both.
+* open-loop stream throughput (samples/s) for both;
+* the firmware's tick behind its byte layer, warm and after the caches were evicted (as when the
+  device process waits between ticks on a shared machine).
 
 Nothing is asserted; on a shared machine the figures move from run to run.
 """
@@ -159,6 +161,41 @@ def fast_codec_us(n: int) -> float:
     return per_tick_us(run, n)
 
 
+def device_tick_cold_us(n: int) -> tuple[float, float]:
+    """The firmware's per-tick cost behind its byte layer (twin included), warm and from cold caches.
+
+    Warm: SERVO_OUT frames back to back. Cold: an 8 MB write sweep between ticks evicts the
+    caches first, as happens when the device process waits between ticks on a shared machine;
+    the sweep's own cost is measured alone and subtracted.
+    """
+    from firmware_sim.firmware import make_device
+    from piezo_hil.protocol import fast
+
+    dev = make_device(seed=1)
+    cfg = m.WireConfig(RATE, 1000, 60000, m.SLEW_UNLIMITED, 2_000_000, 20000, 1000, 10, 0)
+    for fr in (encode_frame(Msg.HELLO, 0, m.HELLO.pack(0x0100)), encode_frame(Msg.CONFIGURE, 1, m.encode_config(cfg)),
+               encode_frame(Msg.ARM, 2)):
+        dev.receive(fr, time.monotonic())
+    reply = dev.receive(encode_frame(Msg.SERVO_BEGIN, 3), time.monotonic())
+    tick = [m.SAMPLE.unpack(FrameDecoder().feed(reply)[0].payload)[0]]
+    junk = bytearray(8 << 20)
+    ones = b"\x01" * len(range(0, len(junk), 64))
+
+    def run(k: int, sweep: bool, device: bool) -> None:
+        rcv, enc, mono = dev.receive, fast.encode_servo_out, time.monotonic
+        for i in range(k):
+            if sweep:
+                junk[::64] = ones
+            if device:
+                rcv(enc(i & 0xFF, tick[0], 20000 + (i & 0xFF)), mono())
+                tick[0] += 1
+
+    warm = per_tick_us(lambda k: run(k, False, True), n)
+    k = max(200, n // 10)
+    cold = per_tick_us(lambda j: run(j, True, True), k, 3) - per_tick_us(lambda j: run(j, True, False), k, 3)
+    return warm, cold
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--ticks", type=int, default=20_000)
@@ -180,6 +217,9 @@ def main() -> None:
         f = null_servo(True, n, truth)
         print(f"  with a no-cost plant ({'with' if truth else 'without'} true position): protocol + HAL per tick: "
               f"twin:// {d:.2f} µs, twin+framed:// {f:.2f} µs")
+    warm, cold = device_tick_cold_us(n)
+    print(f"  firmware tick behind its byte layer (SERVO_OUT in, SAMPLE out, twin included): warm {warm:.2f} µs, "
+          f"after an 8 MB cache sweep {cold:.2f} µs")
     print(f"  codec alone (encode+decode SERVO_OUT and SAMPLE): general framing {codec_us(n):.2f} µs, "
           f"servo fast path {fast_codec_us(n):.2f} µs")
     for url in ("twin://", "twin+framed://"):
