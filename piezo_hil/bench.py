@@ -24,7 +24,6 @@ initialisation, max |y - mean y| over windows of two 100 Hz periods, mean over t
 from __future__ import annotations
 
 import copy
-import functools
 import math
 import time
 from collections.abc import Callable, Sequence
@@ -56,13 +55,14 @@ class BenchOptions:
     url: str = "twin://"
     rows: tuple[str, ...] = ()          # substrings of row names to keep (empty: all)
     cost_ticks: int = 10_000
+    keep_results: bool = False          # keep each row's TrackResult in RowResult.extra["result"]
 
 
 @dataclass
 class Row:
     case: str                            # the thesis's case (groups rows)
     controller: str
-    make: Callable[[DahlParams], Any]
+    make: Callable[[RowContext], Any]        # the controller, from what was identified (RowContext)
     traj: Trajectory
     rate_hz: int
     thesis: Thesis = (None, None, None)
@@ -70,7 +70,7 @@ class Row:
     anchor_offset_um: float = 0.0
     table33: tuple[str, str] | None = None   # (Bashash & Jalili max% / MSE, thesis ARC + Dahl FF max% / MSE)
     periods: float | None = None             # None: BenchOptions.periods
-    needs_dynamics: bool = False             # make(params, step_fit): also takes the identified step (§3.2.2)
+    needs_dynamics: bool = False             # the row uses the identified step: identify it before the rows run
 
 
 @dataclass
@@ -88,6 +88,96 @@ class RowResult:
         return f"{self.row.case} | {self.row.controller}"
 
 
+# --- what the rows' controllers are built from -------------------------------------------------
+class BenchContext:
+    """What was identified on the twin in this run, for the rows' controller factories.
+
+    * ``params``: the extended Dahl model of the major loop (:func:`identify_model`);
+    * :meth:`step_fit`: §3.2.2's 2 V step from the initialised state at 0 V, fitted; identified on
+      first use, once per run;
+    * :meth:`ku`: k_u of §3.3.1, the chord slope of a quasi-static loop of the row's span from its
+      start input (``loop_slope``), measured on a copy of the row's initialised bridge; cached per
+      (rate, start input, span);
+    * :meth:`held`: the initialised bridge of a (rate, start input), kept for the run (each row
+      tracks on a copy).
+    """
+
+    def __init__(self, opts: BenchOptions, params: DahlParams, step_fit: Any = None) -> None:
+        self.opts = opts
+        self.params = params
+        self._step = step_fit
+        self._ku: dict[tuple[int, float, float], float] = {}
+        self._held: dict[tuple[int, float], Any] = {}
+
+    def step_fit(self) -> Any:
+        if self._step is None:
+            self._step = identify_step(self.opts)
+        return self._step
+
+    def held(self, rate_hz: int, start_v: float) -> Any:
+        key = (int(rate_hz), float(start_v))
+        if key not in self._held:
+            self._held[key] = initialised_bridge(self.opts, *key)
+        return self._held[key]
+
+    def held_keys(self) -> list[tuple[int, float]]:
+        return list(self._held)
+
+    def ku(self, rate_hz: int, start_v: float, span_um: float) -> float:
+        from piezo_hil.identification.dynamics import loop_slope
+
+        key = (int(rate_hz), float(start_v), round(float(span_um), 6))
+        if key not in self._ku:
+            b = copy.deepcopy(self.held(rate_hz, start_v))
+            try:
+                self._ku[key] = loop_slope(b, span_um, start_v).ku_um_per_v
+            finally:
+                b.close()
+        return self._ku[key]
+
+    def row(self, r: Row) -> RowContext:
+        from piezo_hil.procedures.build import trajectory_span_um
+        return RowContext(self, r.rate_hz, r.start_v, trajectory_span_um(r.traj))
+
+    def close(self) -> None:
+        for b in self._held.values():
+            b.close()
+        self._held.clear()
+
+
+@dataclass(frozen=True)
+class RowContext:
+    """One row's view of the :class:`BenchContext`: its rate, start input and span."""
+
+    bench: BenchContext
+    rate_hz: int
+    start_v: float
+    span_um: float
+
+    @property
+    def params(self) -> DahlParams:
+        return self.bench.params
+
+    @property
+    def step_fit(self) -> Any:
+        return self.bench.step_fit()
+
+    @property
+    def ku(self) -> float:
+        """k_u of the row's loop (µm/V)."""
+        return self.bench.ku(self.rate_hz, self.start_v, self.span_um)
+
+    def identified(self, cfg: ARCConfig, ku_um_per_v: float | None = None) -> ARCConfig:
+        """``cfg`` with θ̂1..θ̂3(0) from the identified step and k_u (the row's, unless given)."""
+        from piezo_hil.identification.dynamics import with_identified_theta0
+        return with_identified_theta0(cfg, self.step_fit, self.ku if ku_um_per_v is None else ku_um_per_v)
+
+    def dynamics(self) -> Any:
+        """The inverse of the identified step dynamics (g_d = H⁻¹ y_d, ``StageDynamicsInverse``)."""
+        from piezo_hil.control.arc import StageDynamicsInverse
+        return StageDynamicsInverse.from_step_fit(self.step_fit)
+
+
 # --- controllers (the settings the control docs explain) ------------------------------------------
 def _scaled(cfg: ARCConfig, span_um: float) -> ARCConfig:
     """Γ of the first three entries scaled by (2.4/span)²: the thesis's Γ is for a 2.4 µm span and the
@@ -97,39 +187,39 @@ def _scaled(cfg: ARCConfig, span_um: float) -> ARCConfig:
     return cfg.with_(gamma=(g[0] * s, g[1] * s, g[2] * s) + tuple(g[3:]))
 
 
-def arc_thesis(_p: DahlParams) -> ARC:
+def arc_thesis(_c: RowContext) -> ARC:
     return ARC(ARCConfig.thesis_ch3())
 
 
-def arc_span(span_um: float) -> Callable[[DahlParams], ARC]:
-    return lambda _p: ARC(_scaled(ARCConfig.thesis_ch3(), span_um))
+def arc_span(span_um: float) -> Callable[[RowContext], ARC]:
+    return lambda _c: ARC(_scaled(ARCConfig.thesis_ch3(), span_um))
 
 
-def arc_dahl(span_um: float) -> Callable[..., ARC]:
+def arc_dahl(span_um: float, dynamics: bool = False) -> Callable[[RowContext], ARC]:
     """§3.5: ARC + Dahl disturbance feedforward. With the hysteresis fed forward the slope the ARC
     sees is the model's k, so the bounds come from ku = (0.7, 1.2)·k (§3.4.1's way). Given the
-    identified step, the model is driven at the hysteresis output g_d = H⁻¹ y_d
+    ``dynamics``, the model is driven at the hysteresis output g_d = H⁻¹ y_d of the identified step
     (``StageDynamicsInverse``, docs/control.md) instead of at y_d."""
-    from piezo_hil.control.arc import StageDynamicsInverse
     from piezo_hil.identification.dynamics import PhysicalRanges, arc_config_from_ranges
 
-    def make(p: DahlParams, step_fit: Any = None) -> ARC:
+    def make(c: RowContext) -> ARC:
+        p = c.params
         cfg = arc_config_from_ranges(PhysicalRanges(ku=(0.7 * p.k, 1.2 * p.k), offset=1.0))
         model = DahlModel(p)
         model.reset_initialised()           # the state the full-loop initialisation leaves
-        dyn = None if step_fit is None else StageDynamicsInverse.from_step_fit(step_fit)
+        dyn = c.dynamics() if dynamics else None
         return ARCFeedforward(_scaled(cfg, span_um), DisturbanceFeedforward.from_dahl(model), dynamics=dyn)
     return make
 
 
-def arc_time(freq_hz: float, harmonics: Sequence[int] = (1, 3, 5)) -> Callable[[DahlParams], ARC]:
-    return lambda _p: arc_time_harmonics(freq_hz, tuple(harmonics))
+def arc_time(freq_hz: float, harmonics: Sequence[int] = (1, 3, 5)) -> Callable[[RowContext], ARC]:
+    return lambda _c: arc_time_harmonics(freq_hz, tuple(harmonics))
 
 
-def arc_time_tuned(freq_hz: float) -> Callable[[DahlParams], ARC]:
+def arc_time_tuned(freq_hz: float) -> Callable[[RowContext], ARC]:
     """Time harmonics 1..5 (even ones too: the twin's loop is asymmetric, so 200 Hz dominates the
     error), slower adaptation (Γ = 4, 4e5, 4e5, 2e6, harmonics 3e5) and k = 6000."""
-    def make(_p: DahlParams) -> ARC:
+    def make(_c: RowContext) -> ARC:
         hs = (1, 2, 3, 4, 5)
         cfg = ARCConfig.thesis_ch4(hs)
         cfg = cfg.with_(k=6000.0, gamma=(4.0, 4e5, 4e5, 2e6) + (3e5,) * 10,
@@ -138,9 +228,9 @@ def arc_time_tuned(freq_hz: float) -> Callable[[DahlParams], ARC]:
     return make
 
 
-def arc_disp(span_um: float) -> Callable[[DahlParams], ARC]:
+def arc_disp(span_um: float) -> Callable[[RowContext], ARC]:
     """§4.6, first harmonic of displacement over twice the span, Γ scaled for the larger regressor."""
-    def make(_p: DahlParams) -> ARC:
+    def make(_c: RowContext) -> ARC:
         s = (2.4 / span_um) ** 2
         base = ARCConfig.thesis_ch4((1,))
         g = base.gamma
@@ -150,22 +240,23 @@ def arc_disp(span_um: float) -> Callable[[DahlParams], ARC]:
     return make
 
 
-def pid(rate_hz: int) -> Callable[[DahlParams], PID]:
+def pid(rate_hz: int) -> Callable[[RowContext], PID]:
     """PI with a notch at the stage resonance (5.6 kHz) where the rate can carry it (below Nyquist)."""
-    def make(_p: DahlParams) -> PID:
+    def make(_c: RowContext) -> PID:
         base = PIDConfig()
         ok = tuple(n for n in base.notches if n.freq_hz < 0.45 * rate_hz)
         return PID(PIDConfig(kp=base.kp, ki=base.ki, kd=base.kd, d_cutoff_hz=base.d_cutoff_hz, notches=ok))
     return make
 
 
-def smc_linear(_p: DahlParams) -> SlidingModeFF:
+def smc_linear(_c: RowContext) -> SlidingModeFF:
     return SlidingModeFF(SMCConfig(g_um_per_v=1.1))
 
 
-def smc_dahl(p: DahlParams) -> SlidingModeFF:
+def smc_dahl(c: RowContext) -> SlidingModeFF:
     """Bashash & Jalili's structure: the hysteresis inverse (here the identified Dahl model) ahead of
     an integral sliding mode designed on the gain left once the inverse removed the hysteresis."""
+    p = c.params
     model = DahlModel(p)
     model.reset_initialised()
     return SlidingModeFF(SMCConfig(g_um_per_v=p.k), model)
@@ -191,7 +282,7 @@ def all_rows() -> list[Row]:
     rows = [
         Row(T31, "ARC", arc_thesis, sine, 50_000, (50.4, 7.08, 10.3)),
         Row(T31, "ARC + Dahl FF", arc_dahl(2.4), sine, 50_000),
-        Row(T31, "ARC + Dahl FF at g_d = H⁻¹ y_d", arc_dahl(2.4), sine, 50_000, needs_dynamics=True),
+        Row(T31, "ARC + Dahl FF at g_d = H⁻¹ y_d", arc_dahl(2.4, dynamics=True), sine, 50_000, needs_dynamics=True),
         Row(T31, "PID + notch (baseline)", pid(50_000), sine, 50_000),
         Row(T31, "SMC + Dahl inverse (baseline)", smc_dahl, sine, 50_000),
         Row(T31, "SMC + linear inverse (baseline)", smc_linear, sine, 50_000),
@@ -207,7 +298,7 @@ def all_rows() -> list[Row]:
         Row(D9, "ARC", arc_span(9.0), Sine(9.0, 100.0), 10_000, start_v=-2.0, anchor_offset_um=1.5),
         Row(S10, "ARC + Dahl FF", arc_dahl(10.0), Sine(10.0, 100.0), 50_000, (None, None, 16.0),
             start_v=-2.0, anchor_offset_um=1.5),
-        Row(S10, "ARC + Dahl FF at g_d = H⁻¹ y_d", arc_dahl(10.0), Sine(10.0, 100.0), 50_000, (None, None, 16.0),
+        Row(S10, "ARC + Dahl FF at g_d = H⁻¹ y_d", arc_dahl(10.0, dynamics=True), Sine(10.0, 100.0), 50_000, (None, None, 16.0),
             start_v=-2.0, anchor_offset_um=1.5, needs_dynamics=True),
         Row(S10, "ARC", arc_span(10.0), Sine(10.0, 100.0), 50_000, start_v=-2.0, anchor_offset_um=1.5),
         Row(S10, "SMC + Dahl inverse (baseline)", smc_dahl, Sine(10.0, 100.0), 50_000,
@@ -272,7 +363,7 @@ def initialised_bridge(opts: BenchOptions, rate_hz: int, start_v: float) -> Any:
     return b
 
 
-def controller_cost_us(make: Callable[[DahlParams], Any], params: DahlParams, res: Any, rate_hz: int,
+def controller_cost_us(make: Callable[[RowContext], Any], ctx: RowContext, res: Any, rate_hz: int,
                        ticks: int, repeats: int = 3) -> float:
     """Per-tick cost of ``step`` (µs), replayed over the run's own measurements and references;
     the least of ``repeats`` passes (the others carry the machine's noise)."""
@@ -284,7 +375,7 @@ def controller_cost_us(make: Callable[[DahlParams], Any], params: DahlParams, re
     dt = 1.0 / rate_hz
     best = math.inf
     for _ in range(repeats):
-        ctrl = make(params)
+        ctrl = make(ctx)
         ctrl.reset(y[0], float(res.u0_v))
         step = ctrl.step
         t0 = time.perf_counter()
@@ -294,17 +385,24 @@ def controller_cost_us(make: Callable[[DahlParams], Any], params: DahlParams, re
     return best
 
 
-def noise_floor_nm(bridge: Any, rate_hz: int, start_v: float, period_s: float = 0.01) -> float:
-    b = copy.deepcopy(bridge)
-    b.configure(BridgeConfig(sample_rate_hz=rate_hz, safe_v=start_v, **BENCH_BRIDGE))
-    b.arm()
-    y = b.stream(np.full(int(2.0 * rate_hz), start_v)).y_um[int(0.5 * rate_hz):]
-    b.disarm()
-    b.close()
-    n = int(round(2 * period_s * rate_hz))
-    w = y[: (y.size // n) * n].reshape(-1, n)
-    w = w - w.mean(axis=1, keepdims=True)   # creep drift is slow: remove each window's mean
-    return float(np.mean(np.max(np.abs(w), axis=1)) * 1e3)
+def noise_floor_nm(bridge: Any, rate_hz: int, start_v: float, period_s: float = 0.01, hold_s: float = 2.0,
+                   settle_s: float = 0.5, bridge_opts: dict[str, Any] | None = None) -> float:
+    """The sensor-noise floor of e_F (nm) on ``bridge`` as it is (initialised, held at ``start_v``;
+    the caller passes a copy if it wants to keep it): the stage held still for ``hold_s``, the first
+    ``settle_s`` dropped, then :func:`piezo_hil.metrics.noise_floor_nm` over windows of two periods.
+    The bridge is closed at the end."""
+    from piezo_hil.metrics import noise_floor_nm as floor_of
+
+    b = bridge
+    try:
+        b.configure(BridgeConfig(sample_rate_hz=rate_hz, safe_v=start_v, **(BENCH_BRIDGE if bridge_opts is None
+                                                                            else bridge_opts)))
+        b.arm()
+        y = b.stream(np.full(int(hold_s * rate_hz), start_v)).y_um[int(settle_s * rate_hz):]
+        b.disarm()
+    finally:
+        b.close()
+    return floor_of(y, rate_hz, 2.0 * period_s)
 
 
 @dataclass
@@ -314,6 +412,7 @@ class BenchRun:
     noise_floor_nm: dict[int, float]
     model: DahlParams | None
     wall_s: float
+    context: BenchContext | None = None     # what was identified (its bridges are closed)
 
 
 def run_bench(opts: BenchOptions = BenchOptions(), rows: list[Row] | None = None,
@@ -327,42 +426,43 @@ def run_bench(opts: BenchOptions = BenchOptions(), rows: list[Row] | None = None
         rows = [r for r in rows if any(s.lower() in f"{r.case} | {r.controller}".lower() for s in opts.rows)]
     if progress:
         progress("identifying the model", 0, len(rows) + 1)
-    params = identify_model(opts)
-    step_fit = identify_step(opts) if any(r.needs_dynamics for r in rows) else None
-    held: dict[tuple[int, float], Any] = {}
+    ctx = BenchContext(opts, identify_model(opts))
+    if any(r.needs_dynamics for r in rows):
+        ctx.step_fit()
     out: list[RowResult] = []
-    for i, r in enumerate(rows):
-        if should_stop is not None and should_stop():
-            break
-        if progress:
-            progress(f"{r.case} | {r.controller}", i + 1, len(rows) + 1)
-        key = (r.rate_hz, r.start_v)
-        make = functools.partial(r.make, step_fit=step_fit) if r.needs_dynamics else r.make
-        t0 = time.perf_counter()
-        rr = RowResult(r)
-        try:
-            if key not in held:
-                held[key] = initialised_bridge(opts, *key)
-            b = copy.deepcopy(held[key])
+    try:
+        for i, r in enumerate(rows):
+            if should_stop is not None and should_stop():
+                break
+            if progress:
+                progress(f"{r.case} | {r.controller}", i + 1, len(rows) + 1)
+            t0 = time.perf_counter()
+            rr = RowResult(r)
             try:
-                res = track(b, make(params), r.traj, rate_hz=r.rate_hz, periods=r.periods or opts.periods,
-                            initialise=None, start=None, held_v=r.start_v, anchor_offset_um=r.anchor_offset_um,
-                            bridge_opts=BENCH_BRIDGE)
-            finally:
-                b.close()
-            rr.measured, rr.true = res.metrics.get("measured"), res.metrics.get("true")
-            rr.cost_us = controller_cost_us(make, params, res, r.rate_hz, opts.cost_ticks)
-        except Exception as exc:  # noqa: BLE001 - a failing row is reported, the others still run
-            rr.error = f"{type(exc).__name__}: {exc}"
-        rr.wall_s = time.perf_counter() - t0
-        out.append(rr)
-    floors = {}
-    for fs in sorted({k[0] for k in held}):
-        key = (fs, 0.0) if (fs, 0.0) in held else next(k for k in held if k[0] == fs)
-        floors[fs] = noise_floor_nm(held[key], fs, key[1])
-    for b in held.values():
-        b.close()
-    return BenchRun(opts, out, floors, params, time.perf_counter() - t_start)
+                rc = ctx.row(r)
+                ctrl = r.make(rc)
+                b = copy.deepcopy(ctx.held(r.rate_hz, r.start_v))
+                try:
+                    res = track(b, ctrl, r.traj, rate_hz=r.rate_hz, periods=r.periods or opts.periods,
+                                initialise=None, start=None, held_v=r.start_v, anchor_offset_um=r.anchor_offset_um,
+                                bridge_opts=BENCH_BRIDGE)
+                finally:
+                    b.close()
+                rr.measured, rr.true = res.metrics.get("measured"), res.metrics.get("true")
+                rr.extra["result"] = res if opts.keep_results else None
+                rr.cost_us = controller_cost_us(r.make, rc, res, r.rate_hz, opts.cost_ticks)
+            except Exception as exc:  # noqa: BLE001 - a failing row is reported, the others still run
+                rr.error = f"{type(exc).__name__}: {exc}"
+            rr.wall_s = time.perf_counter() - t0
+            out.append(rr)
+        floors = {}
+        keys = ctx.held_keys()
+        for fs in sorted({k[0] for k in keys}):
+            key = (fs, 0.0) if (fs, 0.0) in keys else next(k for k in keys if k[0] == fs)
+            floors[fs] = noise_floor_nm(copy.deepcopy(ctx.held(*key)), fs, key[1])
+    finally:
+        ctx.close()
+    return BenchRun(opts, out, floors, ctx.params, time.perf_counter() - t_start, ctx)
 
 
 # --- output -------------------------------------------------------------------------------------

@@ -110,6 +110,10 @@ class IdentifyConfig:
     method: str = _f("robust", "fit method: robust (variable projection, no derivative of data) or derivative "
                                "(eq. 2.13-2.14)", choices=IDENTIFY_METHODS)
     model_file: str = _f(".piezo-hil/model.dahl.json", "where identify saves the model and later runs load it")
+    controller_file: str = _f(".piezo-hil/controller.json",
+                              "the controller configuration saved from the dynamics identification (§3.2.2 step "
+                              "fit, k_u of the loop); tracking loads it when it exists (identified θ̂(0), "
+                              "arc_dahl's model driven at g_d = H⁻¹ y_d)")
 
 
 @dataclass

@@ -71,3 +71,16 @@ def tracking_metrics_pair(t_s: ArrayLike, y_meas_um: ArrayLike, y_true_um: Array
     if y_true_um is not None:
         out["true"] = tracking_metrics(t_s, y_true_um, yd_um, period_s, range_um)
     return out
+
+
+def noise_floor_nm(y_um: ArrayLike, rate_hz: float, window_s: float) -> float:
+    """The sensor-noise floor of e_F (nm) from a record of the stage held still: max |y - mean y|
+    over consecutive windows of ``window_s`` (e_F's two periods), each window's own mean removed
+    (creep drift is slow), averaged over the windows."""
+    y = np.asarray(y_um, dtype=float)
+    n = int(round(window_s * rate_hz))
+    if n < 2 or y.size < n:
+        raise ValueError(f"noise_floor_nm: need at least one window of {n} >= 2 samples, got {y.size}")
+    w = y[: (y.size // n) * n].reshape(-1, n)
+    w = w - w.mean(axis=1, keepdims=True)
+    return float(np.mean(np.max(np.abs(w), axis=1)) * 1e3)

@@ -138,7 +138,8 @@ def with_identified_theta0(cfg: ARCConfig, span_um: float, start_v: float = 0.0)
     """θ̂1..θ̂3(0) from the identified step (b0, τ) and k_u, the chord slope of a quasi-static loop
     of the trajectory's span from its start input (§3.3.1's definition of k_u), both measured on
     a fresh twin after a full-loop initialisation; clamped to the bounds."""
-    from piezo_hil.identification.dynamics import loop_slope, theta0_from
+    from piezo_hil.identification.dynamics import loop_slope
+    from piezo_hil.identification.dynamics import with_identified_theta0 as identified
 
     fit = _dahl_cache.get("step") or _dahl_cache.setdefault("step", identified_step_fit())
     key = f"ku {span_um} {start_v}"
@@ -147,9 +148,7 @@ def with_identified_theta0(cfg: ARCConfig, span_um: float, start_v: float = 0.0)
         full_loop_initialise(b, *lead(rate_v_per_s=10.0, hold_s=0.5, start_v=start_v), rate_hz=1000)
         _dahl_cache[key] = loop_slope(b, span_um, start_v).ku_um_per_v
         b.close()
-    th = theta0_from(fit, _dahl_cache[key])  # type: ignore[arg-type]
-    th0 = tuple(min(max(t, lo), hi) for t, lo, hi in zip(th[:3], cfg.theta_min, cfg.theta_max))
-    return cfg.with_(theta0=th0 + cfg.theta0[3:])
+    return identified(cfg, fit, _dahl_cache[key])  # type: ignore[arg-type]
 
 
 def ch4_scaled(freq_hz: float, hs: tuple[int, ...] = (1, 3, 5), span_um: float = 2.4) -> ARC:
@@ -240,17 +239,13 @@ ROWS = [
 
 
 def noise_floor_nm(init: InitConfig, rate_hz: int, period_s: float, seed: int = 1) -> float:
+    """The floor measured as the benchmark does (piezo_hil.bench.noise_floor_nm), after this script's
+    initialisation on a fresh twin."""
+    from piezo_hil.bench import noise_floor_nm as floor
+
     b = open_bridge(f"twin://?seed={seed}")
     full_loop_initialise(b, *lead(init.rate_v_per_s, init.hold_s, 0.0), rate_hz=rate_hz)
-    b.configure(BridgeConfig(sample_rate_hz=rate_hz, safe_v=0.0))
-    b.arm()
-    y = b.stream(np.full(int(2.0 * rate_hz), 0.0)).y_um[int(0.5 * rate_hz):]
-    b.disarm()
-    b.close()
-    n = int(round(2 * period_s * rate_hz))
-    w = y[: (y.size // n) * n].reshape(-1, n)
-    w = w - w.mean(axis=1, keepdims=True)   # creep drift is slow: remove each window's mean
-    return float(np.mean(np.max(np.abs(w), axis=1)) * 1e3)
+    return floor(b, rate_hz, 0.0, period_s, bridge_opts={})
 
 
 def offset_at_rest(ctrl: object, on: bool) -> object:

@@ -282,6 +282,49 @@ def theta0_from(fit: StepFit, ku_um_per_v: float, theta4: float = 0.0) -> tuple[
     return (1.0 / (b0 * ku_um_per_v), 1.0 / (tau * b0 * ku_um_per_v), 1.0 / (tau * b0), theta4)
 
 
+def with_identified_theta0(cfg: ARCConfig, fit: StepFit, ku_um_per_v: float) -> ARCConfig:
+    """``cfg`` with θ̂1..θ̂3(0) from the identified step and k_u (:func:`theta0_from`), clamped to
+    its bounds; θ̂4(0) and the harmonic amplitudes' θ̂(0) are kept."""
+    th = theta0_from(fit, ku_um_per_v)
+    th0 = tuple(min(max(t, lo), hi) for t, lo, hi in zip(th[:3], cfg.theta_min, cfg.theta_max))
+    return cfg.with_(theta0=th0 + tuple(cfg.theta0[3:]))
+
+
+@dataclass(frozen=True)
+class Identification:
+    """What the dynamics identification found, for the controllers that use it: the §3.2.2 step
+    fit (θ̂(0), the dynamics inverse of §3.5's feedforward) and k_u of the loop (§3.3.1)."""
+
+    step: StepFit | None = None
+    ku_um_per_v: float | None = None
+
+    def as_dict(self) -> dict[str, Any]:
+        return {"step": None if self.step is None else self.step.as_dict(), "ku_um_per_v": self.ku_um_per_v}
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any] | None, where: str = "identification") -> Identification:
+        """From :meth:`as_dict` (e.g. the ``identification`` object of a saved controller config)."""
+        d = d or {}
+        step = d.get("step")
+        fit = None
+        if step is not None:
+            if not isinstance(step, dict):
+                raise ConfigError(f"{where}: 'step' must be an object of the step fit's fields")
+            names = set(StepFit.__dataclass_fields__)
+            if set(step) != names:
+                raise ConfigError(f"{where}: 'step' needs exactly the keys {sorted(names)}, got {sorted(step)}")
+            try:
+                fit = StepFit(**{k: float(v) for k, v in step.items()})
+            except (TypeError, ValueError):
+                raise ConfigError(f"{where}: 'step' values must be numbers") from None
+        ku = d.get("ku_um_per_v")
+        if ku is not None:
+            if not isinstance(ku, (int, float)) or not ku > 0.0:
+                raise ConfigError(f"{where}: 'ku_um_per_v' must be a number > 0, got {ku!r}")
+            ku = float(ku)
+        return cls(fit, ku)
+
+
 # --------------------------------------------------------------------- saved configuration
 def save_controller_config(path: str | Path, cfg: ARCConfig, identification: dict[str, Any] | None = None) -> Path:
     """Write the ARC configuration (and what it was derived from) as versioned JSON."""

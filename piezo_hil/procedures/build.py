@@ -1,7 +1,14 @@
 """From the validated configuration to the objects a tracking run uses: trajectory and controller.
 
-    traj = build_trajectory(cfg)                 # [trajectory]
-    ctrl = build_controller(cfg, traj, params)   # [controller]; params: the identified Dahl model
+    traj = build_trajectory(cfg)                          # [trajectory]
+    ctrl = build_controller(cfg, traj, params, ident)     # [controller]; params: the identified Dahl
+                                                          # model; ident: the identified dynamics
+
+With an :class:`~piezo_hil.identification.dynamics.Identification` (the §3.2.2 step fit and k_u of
+the loop, saved by the dynamics identification) the ARC family starts from the identified θ̂(0)
+instead of the thesis's (when the configuration leaves θ̂(0) at the thesis's values), and
+``arc_dahl`` drives its model at g_d = H⁻¹ y_d through the inverse of the identified step dynamics
+(``StageDynamicsInverse``, docs/control.md) instead of at y_d.
 
 ``trajectory.amplitude_um`` is half the peak-to-peak span (a sine spans 2·amplitude), and the
 trajectory starts at 0: tracking anchors it at the stage's measured start position plus
@@ -13,11 +20,12 @@ from __future__ import annotations
 from typing import Any
 
 from piezo_hil.config import Config, thesis_defaults
-from piezo_hil.control.arc import ARC, ARCConfig, ARCFeedforward, DisturbanceFeedforward
+from piezo_hil.control.arc import ARC, ARCConfig, ARCFeedforward, DisturbanceFeedforward, StageDynamicsInverse
 from piezo_hil.control.harmonic import DisplacementHarmonics, TimeHarmonics
 from piezo_hil.control.pid import PID, Notch, PIDConfig
 from piezo_hil.control.smc import SlidingModeFF, SMCConfig
 from piezo_hil.errors import ConfigError, DataError
+from piezo_hil.identification.dynamics import Identification, with_identified_theta0
 from piezo_hil.models.dahl import DahlModel, DahlParams
 from piezo_hil.trajectories import PseudoTriangle, Sine, Square, Trajectory, from_file, table_3_2
 
@@ -52,14 +60,18 @@ def trajectory_span_um(traj: Trajectory) -> float:
     return float(np.ptp(y))
 
 
-def arc_config(cfg: Config, traj: Trajectory | None = None, params: DahlParams | None = None) -> ARCConfig:
-    """The ARC settings of [controller]. Two settings follow the case when left at the thesis's
+def arc_config(cfg: Config, traj: Trajectory | None = None, params: DahlParams | None = None,
+               ident: Identification | None = None) -> ARCConfig:
+    """The ARC settings of [controller]. Three settings follow the case when left at the thesis's
     values (as the benchmark does, docs/results.md):
 
     * Γ: the thesis's is for its 2.4 µm span and the regressor grows with the span, so for a
       larger span the first three entries are scaled by (2.4/span)²;
     * arc_dahl's θ bounds: with the hysteresis fed forward the slope the ARC sees is the model's
-      k, so the bounds are derived from ku = (0.7, 1.2)·k the way §3.4.1 derives them.
+      k, so the bounds are derived from ku = (0.7, 1.2)·k the way §3.4.1 derives them;
+    * θ̂1..θ̂3(0), given the identified step in ``ident``: 1/(b0 ku), 1/(τ b0 ku), 1/(τ b0) with
+      b0, τ from the step and ku the identified loop slope (for arc_dahl the model's k, the slope
+      left once the hysteresis is fed forward), clamped to the bounds.
     """
     c = cfg.controller
     assert c.k is not None and c.epsilon is not None and c.d_max is not None
@@ -72,13 +84,19 @@ def arc_config(cfg: Config, traj: Trajectory | None = None, params: DahlParams |
         r = arc_config_from_ranges(PhysicalRanges(ku=(0.7 * params.k, 1.2 * params.k), offset=1.0))
         lo, hi = r.theta_min, r.theta_max
         th0 = tuple(min(max(t, a), b) for t, a, b in zip(th0, lo, hi))
+    ku = None
+    if ident is not None and ident.step is not None and list(c.theta0 or ()) == d.get("theta0"):
+        ku = params.k if c.type == "arc_dahl" and params is not None else ident.ku_um_per_v
     if traj is not None and list(gamma) == d.get("gamma"):
         span = trajectory_span_um(traj)
         if span > 2.4:
             s = (2.4 / span) ** 2
             gamma = (gamma[0] * s, gamma[1] * s, gamma[2] * s) + gamma[3:]
-    return ARCConfig(theta0=th0, theta_min=lo, theta_max=hi, gamma=gamma, k=c.k, eps=c.epsilon,
-                     d_max=c.d_max, u_min_v=cfg.stage.u_min_v, u_max_v=cfg.stage.u_max_v)
+    out = ARCConfig(theta0=th0, theta_min=lo, theta_max=hi, gamma=gamma, k=c.k, eps=c.epsilon,
+                    d_max=c.d_max, u_min_v=cfg.stage.u_min_v, u_max_v=cfg.stage.u_max_v)
+    if ku is not None and ident is not None and ident.step is not None:
+        out = with_identified_theta0(out, ident.step, ku)
+    return out
 
 
 def _fundamental_hz(cfg: Config, traj: Trajectory) -> float:
@@ -94,24 +112,29 @@ class _NoFeedforward:
         return 0.0
 
 
-def build_controller(cfg: Config, traj: Trajectory, params: DahlParams | None = None) -> Any:
-    """The controller of ``controller.type``, with the thesis's settings unless overridden."""
+def build_controller(cfg: Config, traj: Trajectory, params: DahlParams | None = None,
+                     ident: Identification | None = None) -> Any:
+    """The controller of ``controller.type``, with the thesis's settings unless overridden, and the
+    identified θ̂(0) and dynamics inverse when ``ident`` carries them (module docstring)."""
     c = cfg.controller
     s = cfg.stage
     if c.type == "arc":
-        return ARC(arc_config(cfg, traj))
+        return ARC(arc_config(cfg, traj, ident=ident))
     if c.type == "arc_dahl":
         if params is None:
             raise DataError("controller arc_dahl needs the identified hysteresis model: run `piezo-hil identify`")
         model = DahlModel(params)
         model.reset_initialised()        # the state a full-loop initialisation leaves (§2.2.3)
-        return ARCFeedforward(arc_config(cfg, traj, params), DisturbanceFeedforward.from_dahl(model))
+        dyn = None if ident is None or ident.step is None else StageDynamicsInverse.from_step_fit(ident.step)
+        return ARCFeedforward(arc_config(cfg, traj, params, ident), DisturbanceFeedforward.from_dahl(model),
+                              dynamics=dyn)
     if c.type == "arc_harmonic_time":
-        return ARC(arc_config(cfg, traj), TimeHarmonics(_fundamental_hz(cfg, traj), tuple(c.harmonics or ())))
+        return ARC(arc_config(cfg, traj, ident=ident),
+                   TimeHarmonics(_fundamental_hz(cfg, traj), tuple(c.harmonics or ())))
     if c.type == "arc_harmonic_disp":
         span = getattr(traj, "span_um", None) or 2.0 * cfg.trajectory.amplitude_um
         period = c.displacement_period_um or 2.0 * span
-        return ARC(arc_config(cfg, traj), DisplacementHarmonics(period, tuple(c.harmonics or ())))
+        return ARC(arc_config(cfg, traj, ident=ident), DisplacementHarmonics(period, tuple(c.harmonics or ())))
     if c.type == "pid":
         p = c.pid
         notches = (Notch(p.notch_hz, 2.0 * p.notch_zeta * p.notch_hz),) if p.notch_hz > 0 else ()

@@ -242,6 +242,21 @@ def model_params(ctx: JobContext, required: bool = True) -> DahlParams | None:
     return None
 
 
+def identification(ctx: JobContext) -> Any:
+    """The identified dynamics (step fit, k_u) for the controller: the one the state holds (an
+    identification this service ran), else the ``identification`` of identify.controller_file
+    when that file exists, else None (the thesis's θ̂(0), feedforward at y_d)."""
+    from piezo_hil.identification.dynamics import Identification, load_controller_config
+    m = ctx.state.model or {}
+    if isinstance(m.get("dynamics"), dict):
+        return Identification.from_dict(m["dynamics"], "state: model.dynamics")
+    path = Path(ctx.config.identify.controller_file)
+    if not path.exists():
+        return None
+    _cfg, ident = load_controller_config(path)
+    return Identification.from_dict(ident, f"controller config {path}: 'identification'")
+
+
 # --- validate, feedforward ----------------------------------------------------------------------
 def validate_job(ctx: JobContext) -> dict[str, Any]:
     """The §2.5 experiments with the identified model; each initialises unless it tests not doing so."""
@@ -300,7 +315,8 @@ def track_job(ctx: JobContext) -> dict[str, Any]:
     needs_model = cfg.controller.type == "arc_dahl" or (cfg.controller.type == "smc"
                                                           and cfg.controller.smc.inverse == "dahl")
     params = model_params(ctx, required=cfg.controller.type == "arc_dahl") if needs_model else None
-    ctrl = build_controller(cfg, traj, params)
+    ident = identification(ctx) if cfg.controller.type.startswith("arc") else None
+    ctrl = build_controller(cfg, traj, params, ident)
     held = held_input_v(ctx, rate)
     init = None if held is not None else init_config(cfg, rate)
     start = StartConfig(start_v=cfg.trajectory.start_v, hold_s=1.0,
@@ -328,7 +344,8 @@ def track_job(ctx: JobContext) -> dict[str, Any]:
     ctx.state.controller_state = {"type": cfg.controller.type, "theta": list(theta)}
     out: dict[str, Any] = {"controller": cfg.controller.type, "trajectory": traj.name, "rate_hz": rate,
                            "ticks": int(res.u_v.size), "y0_um": res.y0_um,
-                           "initialised_first": init is not None}
+                           "initialised_first": init is not None,
+                           "identified_dynamics": ident is not None and ident.step is not None}
     for which, m in res.metrics.items():
         for k, v in m.as_dict().items():
             out[f"{which}_{k}"] = v
