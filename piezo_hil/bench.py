@@ -188,23 +188,34 @@ def _scaled(cfg: ARCConfig, span_um: float) -> ARCConfig:
 
 
 def arc_thesis(_c: RowContext) -> ARC:
+    """§3.4.1's settings as printed (for the thesis's stage): θ̂(0) = [1.6, 600, 600, 0], k = 7000."""
     return ARC(ARCConfig.thesis_ch3())
+
+
+def arc_identified(c: RowContext) -> ARC:
+    """§3.4.1's gains and bounds with θ̂1..θ̂3(0) identified (step fit, k_u of the row's loop) and
+    θ̂4(0) at rest where the stage starts (the identified configuration a tracking run loads)."""
+    return ARC(c.identified(ARCConfig.thesis_ch3()).with_(theta4_at_rest=True))
 
 
 def arc_span(span_um: float) -> Callable[[RowContext], ARC]:
     return lambda _c: ARC(_scaled(ARCConfig.thesis_ch3(), span_um))
 
 
-def arc_dahl(span_um: float, dynamics: bool = False) -> Callable[[RowContext], ARC]:
+def arc_dahl(span_um: float, dynamics: bool = False, identified: bool = False) -> Callable[[RowContext], ARC]:
     """§3.5: ARC + Dahl disturbance feedforward. With the hysteresis fed forward the slope the ARC
     sees is the model's k, so the bounds come from ku = (0.7, 1.2)·k (§3.4.1's way). Given the
     ``dynamics``, the model is driven at the hysteresis output g_d = H⁻¹ y_d of the identified step
-    (``StageDynamicsInverse``, docs/control.md) instead of at y_d."""
+    (``StageDynamicsInverse``, docs/control.md) instead of at y_d. With ``identified``, θ̂1..θ̂3(0)
+    come from the identified step with k_u = the model's k (the slope left once the hysteresis is fed
+    forward) and θ̂4(0) is at rest where the stage starts."""
     from piezo_hil.identification.dynamics import PhysicalRanges, arc_config_from_ranges
 
     def make(c: RowContext) -> ARC:
         p = c.params
         cfg = arc_config_from_ranges(PhysicalRanges(ku=(0.7 * p.k, 1.2 * p.k), offset=1.0))
+        if identified:
+            cfg = c.identified(cfg, p.k).with_(theta4_at_rest=True)
         model = DahlModel(p)
         model.reset_initialised()           # the state the full-loop initialisation leaves
         dyn = c.dynamics() if dynamics else None
@@ -213,7 +224,60 @@ def arc_dahl(span_um: float, dynamics: bool = False) -> Callable[[RowContext], A
 
 
 def arc_time(freq_hz: float, harmonics: Sequence[int] = (1, 3, 5)) -> Callable[[RowContext], ARC]:
+    """§4.5.1's settings as printed (for the thesis's stage): k = 8000, Γ 2e6 for θ̂4 and the harmonics."""
     return lambda _c: arc_time_harmonics(freq_hz, tuple(harmonics))
+
+
+def arc_time_scaled(freq_hz: float, harmonics: Sequence[int] = (1, 3, 5)) -> Callable[[RowContext], ARC]:
+    """§4.5.1's settings with θ̂1..θ̂3(0) identified, θ̂4(0) at rest, and k and Γ scaled by θ̂1(0)/1.6:
+    eq. 3.23's error dynamics (k/θ1, Γ/θ1) as the thesis chose them for θ1 = 1.6, kept at the
+    identified θ1 (the loop gain, k times the stage's slope, is then what the thesis had)."""
+    def make(c: RowContext) -> ARC:
+        cfg = c.identified(ARCConfig.thesis_ch4(tuple(harmonics))).with_(theta4_at_rest=True)
+        r = cfg.theta0[0] / 1.6
+        return arc_time_harmonics(freq_hz, tuple(harmonics), cfg.with_(k=cfg.k * r, gamma=tuple(g * r for g in cfg.gamma)))
+    return make
+
+
+@dataclass(frozen=True)
+class HarmonicTuning:
+    """Time-harmonic ARC settings tuned for the twin (scripts/harmonic_tuning_study.py, docs/control.md):
+    a lower k than §4.5.1's 8000 (a damped loop feeds less sensor noise back: e_F is mostly noise),
+    harmonics 1..9 (odd and even: the twin's loop is asymmetric; 7 and 9 lie at and above the
+    crossover), each adapted on the basis turned by ψ_n, the phase of the path from v to e at n·f
+    from the identified dynamics (``harmonic_adapt_phases``), so that every resonator converges
+    whatever its frequency; slower θ̂1..θ̂3 adaptation than the thesis's (4, 4e5, 4e5), harmonic
+    amplitudes bounded at ±500 like the first pair of §4.5.1, θ̂(0) identified, θ̂4(0) at rest."""
+
+    harmonics: tuple[int, ...] = tuple(range(1, 10))
+    k: float = 3500.0
+    gamma_theta: tuple[float, float, float, float] = (4.0, 4e5, 4e5, 2e6)
+    gamma_harmonic: float = 3e5
+    amplitude_bound: float = 500.0
+    eps: float = 1e10
+    d_max: float = 500.0
+
+    def config(self) -> ARCConfig:
+        m = len(self.harmonics)
+        base = ARCConfig.thesis_ch4(self.harmonics)
+        return base.with_(k=self.k, eps=self.eps, d_max=self.d_max,
+                          gamma=self.gamma_theta + (self.gamma_harmonic,) * (2 * m),
+                          theta_min=base.theta_min[:4] + (-self.amplitude_bound,) * (2 * m),
+                          theta_max=base.theta_max[:4] + (self.amplitude_bound,) * (2 * m))
+
+
+TWIN_HARMONICS = HarmonicTuning()
+
+
+def arc_time_twin(freq_hz: float, tuning: HarmonicTuning = TWIN_HARMONICS) -> Callable[[RowContext], ARC]:
+    """The time-harmonic ARC with :class:`HarmonicTuning`, θ̂(0) and ψ_n from what was identified."""
+    from piezo_hil.control.harmonic import harmonic_adapt_phases
+
+    def make(c: RowContext) -> ARC:
+        cfg = c.identified(tuning.config()).with_(theta4_at_rest=True)
+        psi = harmonic_adapt_phases(freq_hz, tuning.harmonics, cfg, c.step_fit, c.ku, c.rate_hz)
+        return arc_time_harmonics(freq_hz, tuning.harmonics, cfg, psi)
+    return make
 
 
 def arc_time_tuned(freq_hz: float) -> Callable[[RowContext], ARC]:
@@ -280,15 +344,21 @@ TABLE_3_3_PERIODS = {"a": 4, "b": 2, "c": 10, "d": 5, "e": 20, "f": 10}   # 0.2-
 def all_rows() -> list[Row]:
     sine = Sine(2.4, 100.0)
     rows = [
-        Row(T31, "ARC", arc_thesis, sine, 50_000, (50.4, 7.08, 10.3)),
-        Row(T31, "ARC + Dahl FF", arc_dahl(2.4), sine, 50_000),
-        Row(T31, "ARC + Dahl FF at g_d = H⁻¹ y_d", arc_dahl(2.4, dynamics=True), sine, 50_000, needs_dynamics=True),
+        Row(T31, "ARC, thesis's settings (§3.4.1)", arc_thesis, sine, 50_000, (50.4, 7.08, 10.3)),
+        Row(T31, "ARC, identified θ̂(0)", arc_identified, sine, 50_000, (50.4, 7.08, 10.3)),
+        Row(T31, "ARC + Dahl FF at y_d, identified θ̂(0)", arc_dahl(2.4, identified=True), sine, 50_000),
+        Row(T31, "ARC + Dahl FF at g_d = H⁻¹ y_d, identified θ̂(0)", arc_dahl(2.4, dynamics=True, identified=True),
+            sine, 50_000, needs_dynamics=True),
         Row(T31, "PID + notch (baseline)", pid(50_000), sine, 50_000),
         Row(T31, "SMC + Dahl inverse (baseline)", smc_dahl, sine, 50_000),
         Row(T31, "SMC + linear inverse (baseline)", smc_linear, sine, 50_000),
-        Row(T452, "ARC + time harmonics 1,3,5", arc_time(100.0), sine, 10_000, (33.6, 4.36, 3.07)),
-        Row(T452, "ARC + time harmonics 1..5, twin-tuned", arc_time_tuned(100.0), sine, 10_000, (33.6, 4.36, 3.07)),
-        Row(T452, "ARC", arc_thesis, sine, 10_000),
+        Row(T452, "ARC + time harmonics 1,3,5, thesis's settings (§4.5.1)", arc_time(100.0), sine, 10_000,
+            (33.6, 4.36, 3.07)),
+        Row(T452, "ARC + time harmonics 1,3,5, identified θ̂(0), k and Γ × θ̂1(0)/1.6", arc_time_scaled(100.0),
+            sine, 10_000, (33.6, 4.36, 3.07)),
+        Row(T452, "ARC + time harmonics 1..9, twin-tuned, identified θ̂(0) and ψ_n", arc_time_twin(100.0),
+            sine, 10_000, (33.6, 4.36, 3.07)),
+        Row(T452, "ARC, identified θ̂(0)", arc_identified, sine, 10_000),
         Row(T452, "PI, no notch above Nyquist (baseline)", pid(10_000), sine, 10_000),
         Row(TRI, "ARC + time harmonics 1,3,5", arc_time(50.0), PseudoTriangle(2.4, 50.0), 10_000,
             (None, None, 7.22)),

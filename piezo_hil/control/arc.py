@@ -253,7 +253,11 @@ class ARC(LoggedTerms):
             lo_t = self._lo
             hi_t = self._hi
             ge = e * dt
-            phi = (p0, p1, x2, 1.0) if basis is None else (p0, p1, x2, 1.0, *ext)
+            if basis is None:
+                phi: Sequence[float] = (p0, p1, x2, 1.0)
+            else:
+                ad = getattr(basis, "adapt", None)   # a basis may adapt on its own regressor
+                phi = (p0, p1, x2, 1.0, *(ext if ad is None else ad))
             for i, p in enumerate(phi):
                 r = g[i] * p * ge
                 t = th[i]
