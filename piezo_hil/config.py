@@ -184,6 +184,10 @@ class ControllerConfig:
                              lo=0.0, hi=1e9, optional=True, live=True)
     harmonics: list[int] | None = _f(None, "harmonic orders n; thesis [1, 3, 5] in time (§4.5.1), [1] in "
                                            "displacement (§4.6.2)", lo=1, hi=50, optional=True)
+    harmonic_phase: str = _f("identified", "phase the time harmonics adapt on: identified (each pair on its basis "
+                                           "turned by the phase of the path from v to e at its frequency, from the "
+                                           "identified dynamics, when identify.controller_file holds them) or thesis "
+                                           "(eq. 3.15 as printed)", choices=("identified", "thesis"))
     displacement_period_um: float = _f(0.0, "period of the displacement harmonics (µm); 0: twice the span",
                                        lo=0.0, hi=1e4)
     filter_zeta: float = _f(1.0, "trajectory filter damping ζ (eq. 3.24)", lo=0.0, lo_open=True, hi=10.0)

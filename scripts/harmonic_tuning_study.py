@@ -106,7 +106,7 @@ def noise_gain(cfg: ARCConfig, hs: tuple[int, ...], slope: float,
             den = 1 - 2 * cw * zi + zi ** 2
             p = psi[j] if psi else 0.0
             c = c + g * dt * (np.cos(p) * (zi * cw - zi ** 2) + np.sin(p) * zi * sw) / den
-        L0 = loop(FS, 0.0, 0.0, cfg.theta0[2], slope, f)          # dt/(z - 1 + θ3 dt)·S·G per unit c
+        L0 = loop(FS, 1.0, 0.0, cfg.theta0[2], slope, f)          # dt/(z - 1 + θ3 dt)·S·G per unit c
         L = L + L0 * c
     S = np.abs(1.0 / (1.0 + L))
     i = int(np.argmax(S))
@@ -139,9 +139,16 @@ TUNED = dict(hs=(1, 2, 3, 4, 5), k=6000.0, g13=(4.0, 4e5, 4e5), g4=2e6, gh=3e5) 
 SETTINGS = [
     Setting("thesis §4.5.1 (1,3,5, k 8000, Γ 2e6)", amp=50.0),
     Setting("thesis, θ̂(0) identified, k, Γ × θ̂1(0)/1.6", amp=50.0, identified=True, scale=True),
-    Setting("twin-tuned 1..5 k 6000 (bench row)", **TUNED),
+    Setting("thesis, θ̂(0) identified, k, Γ × θ̂1(0)/1.6, θ̂4 rest", amp=50.0, identified=True, scale=True, rest=True),
+    Setting("  same, ψ_n", amp=50.0, identified=True, scale=True, rest=True, lead=1.0),
+    Setting("  same, ψ_n, 1..9", hs=tuple(range(1, 10)), amp=50.0, identified=True, scale=True, rest=True, lead=1.0),
+    Setting("twin-tuned 1..5 k 6000 (the old bench row)", **TUNED),
     Setting("twin-tuned 1..5, θ̂(0) identified", identified=True, **TUNED),
     Setting("twin-tuned 1..5, θ̂(0) identified, θ̂4(0) at rest", identified=True, rest=True, **TUNED),
+    Setting("bench's twin-tuned: 1..9 k 3500 Γ 4,4e5 γ4 2e6 Γh 3e5 ψ", hs=tuple(range(1, 10)), k=3500.0,
+            g13=(4.0, 4e5, 4e5), g4=2e6, gh=3e5, identified=True, rest=True, lead=1.0),
+    Setting("  same without ψ (eq. 3.15 as printed)", hs=tuple(range(1, 10)), k=3500.0,
+            g13=(4.0, 4e5, 4e5), g4=2e6, gh=3e5, identified=True, rest=True),
 ]
 
 

@@ -6,9 +6,10 @@
 
 With an :class:`~piezo_hil.identification.dynamics.Identification` (the §3.2.2 step fit and k_u of
 the loop, saved by the dynamics identification) the ARC family starts from the identified θ̂(0)
-instead of the thesis's (when the configuration leaves θ̂(0) at the thesis's values), and
-``arc_dahl`` drives its model at g_d = H⁻¹ y_d through the inverse of the identified step dynamics
-(``StageDynamicsInverse``, docs/control.md) instead of at y_d.
+instead of the thesis's (when the configuration leaves θ̂(0) at the thesis's values) with θ̂4(0) at
+rest, ``arc_dahl`` drives its model at g_d = H⁻¹ y_d through the inverse of the identified step
+dynamics (``StageDynamicsInverse``, docs/control.md) instead of at y_d, and ``arc_harmonic_time``
+adapts each harmonic on its basis turned by ψ_n (``harmonic_adapt_phases``; controller.harmonic_phase).
 
 ``trajectory.amplitude_um`` is half the peak-to-peak span (a sine spans 2·amplitude), and the
 trajectory starts at 0: tracking anchors it at the stage's measured start position plus
@@ -21,7 +22,7 @@ from typing import Any
 
 from piezo_hil.config import Config, thesis_defaults
 from piezo_hil.control.arc import ARC, ARCConfig, ARCFeedforward, DisturbanceFeedforward, StageDynamicsInverse
-from piezo_hil.control.harmonic import DisplacementHarmonics, TimeHarmonics
+from piezo_hil.control.harmonic import DisplacementHarmonics, TimeHarmonics, harmonic_adapt_phases
 from piezo_hil.control.pid import PID, Notch, PIDConfig
 from piezo_hil.control.smc import SlidingModeFF, SMCConfig
 from piezo_hil.errors import ConfigError, DataError
@@ -95,7 +96,9 @@ def arc_config(cfg: Config, traj: Trajectory | None = None, params: DahlParams |
     out = ARCConfig(theta0=th0, theta_min=lo, theta_max=hi, gamma=gamma, k=c.k, eps=c.epsilon,
                     d_max=c.d_max, u_min_v=cfg.stage.u_min_v, u_max_v=cfg.stage.u_max_v)
     if ku is not None and ident is not None and ident.step is not None:
-        out = with_identified_theta0(out, ident.step, ku)
+        # identified θ̂1..θ̂3(0), and θ̂4(0) at rest where the stage starts (docs/control.md): with
+        # θ̂4(0) = 0 the design model rests at y = (θ̂3/θ̂2) u, which the sensor's zero need not be
+        out = with_identified_theta0(out, ident.step, ku).with_(theta4_at_rest=True)
     return out
 
 
@@ -129,8 +132,15 @@ def build_controller(cfg: Config, traj: Trajectory, params: DahlParams | None = 
         return ARCFeedforward(arc_config(cfg, traj, params, ident), DisturbanceFeedforward.from_dahl(model),
                               dynamics=dyn)
     if c.type == "arc_harmonic_time":
-        return ARC(arc_config(cfg, traj, ident=ident),
-                   TimeHarmonics(_fundamental_hz(cfg, traj), tuple(c.harmonics or ())))
+        acfg = arc_config(cfg, traj, ident=ident)
+        f0 = _fundamental_hz(cfg, traj)
+        hs = tuple(c.harmonics or ())
+        psi = None
+        if c.harmonic_phase == "identified" and ident is not None and ident.step is not None \
+                and ident.ku_um_per_v is not None:
+            from piezo_hil.config import servo_rate_hz
+            psi = harmonic_adapt_phases(f0, hs, acfg, ident.step, ident.ku_um_per_v, servo_rate_hz(cfg))
+        return ARC(acfg, TimeHarmonics(f0, hs, psi))
     if c.type == "arc_harmonic_disp":
         span = getattr(traj, "span_um", None) or 2.0 * cfg.trajectory.amplitude_um
         period = c.displacement_period_um or 2.0 * span
