@@ -110,6 +110,9 @@ class IdentifyConfig:
     method: str = _f("robust", "fit method: robust (variable projection, no derivative of data) or derivative "
                                "(eq. 2.13-2.14)", choices=IDENTIFY_METHODS)
     model_file: str = _f(".piezo-hil/model.dahl.json", "where identify saves the model and later runs load it")
+    dynamics: bool = _f(False, "identify also the dynamics: §3.2.2's 2 V step from the initialised state at 0 V and "
+                               "k_u of a slow loop of the trajectory's span from trajectory.start_v, each after its "
+                               "own full-loop initialisation; saved to identify.controller_file")
     controller_file: str = _f(".piezo-hil/controller.json",
                               "the controller configuration saved from the dynamics identification (§3.2.2 step "
                               "fit, k_u of the loop); tracking loads it when it exists (identified θ̂(0), "

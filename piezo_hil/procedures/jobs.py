@@ -221,9 +221,60 @@ def identify_job(ctx: JobContext) -> dict[str, Any]:
     save_model(path, fit.params, meta=meta)
     ctx.state.model = {"params": fit.params.to_dict(), "path": str(path), "source": loop.source}
     out: dict[str, Any] = {"model_file": str(path), "source": loop.source, "range_um": loop.range_um}
+    if c.dynamics and not file:
+        out.update(identify_dynamics(ctx, fit.params))
     out.update({f"param_{k}": v for k, v in fit.params.to_dict().items() if isinstance(v, (int, float))})
     out.update({k: v for k, v in fit.to_dict().items() if isinstance(v, (int, float, str)) and k != "extra"})
     return out
+
+
+def identify_dynamics(ctx: JobContext, params: DahlParams | None = None) -> dict[str, Any]:
+    """§3.2.2's step and §3.3.1's k_u on the stage, saved with the ARC configuration built from them
+    to identify.controller_file (and kept in the state, ``model.dynamics``).
+
+    The step is a 2 V step from the initialised state at 0 V, recorded at 50 kHz; k_u the chord
+    slope of a slow loop of the trajectory's span from trajectory.start_v (``loop_slope``). Each
+    starts from its own full-loop initialisation; afterwards the stage counts as not initialised."""
+    from piezo_hil.identification.dynamics import (Identification, loop_slope, save_controller_config,
+                                                   step_response)
+    from .build import arc_config, build_trajectory, trajectory_span_um
+    from .track import StartConfig, full_loop_initialise
+    cfg = ctx.config
+    b = _need_bridge(ctx)
+    s = cfg.stage
+    rate = open_loop_rate_hz(cfg)
+    ic = init_config(cfg, rate)
+    traj = build_trajectory(cfg)
+    span = trajectory_span_um(traj)
+    start_v = cfg.trajectory.start_v
+    ctx.state.invalidate("the dynamics identification moved the stage")
+    if b.phase == "armed":
+        b.disarm()
+    ctx.progress.phase("dynamics: initialisation before the step", total=None)
+    full_loop_initialise(b, ic, StartConfig(start_v=0.0, hold_s=1.0, rate_v_per_s=ic.rate_v_per_s), rate_hz=rate,
+                         u_min_v=s.u_min_v, u_max_v=s.u_max_v, progress=StepProgress(ctx, "dynamics: "),
+                         bridge_opts=bridge_opts(cfg))
+    ctx.check_stop()
+    fit, t, y = step_response(b, start_v=0.0, rate_hz=50_000, u_min_v=s.u_min_v, u_max_v=s.u_max_v)
+    ctx.rec.event("fit", f"step: a = {fit.fast_fraction:.3f}, τ1 = {fit.tau1_s * 1e6:.0f} µs, "
+                         f"τ2 = {fit.tau2_s * 1e3:.2f} ms, delay {fit.delay_s * 1e6:.0f} µs", **fit.as_dict())
+    ctx.progress.phase("dynamics: initialisation before the loop", total=None)
+    full_loop_initialise(b, ic, StartConfig(start_v=start_v, hold_s=1.0, rate_v_per_s=ic.rate_v_per_s),
+                         rate_hz=rate, u_min_v=s.u_min_v, u_max_v=s.u_max_v,
+                         progress=StepProgress(ctx, "dynamics: "), bridge_opts=bridge_opts(cfg))
+    ctx.check_stop()
+    ku = loop_slope(b, span, start_v, u_min_v=s.u_min_v, u_max_v=s.u_max_v)
+    ident = Identification(fit, ku.ku_um_per_v)
+    path = Path(cfg.identify.controller_file)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    meta = dict(ident.as_dict(), span_um=span, start_v=start_v, controller_type=cfg.controller.type)
+    save_controller_config(path, arc_config(cfg, traj, params, ident), meta)
+    m = dict(ctx.state.model or {})
+    m["dynamics"] = ident.as_dict()
+    ctx.state.model = m
+    return {"controller_file": str(path), "step_fast_fraction": fit.fast_fraction, "step_tau1_s": fit.tau1_s,
+            "step_tau2_s": fit.tau2_s, "step_delay_s": fit.delay_s, "ku_um_per_v": ku.ku_um_per_v,
+            "ku_span_um": span}
 
 
 def model_params(ctx: JobContext, required: bool = True) -> DahlParams | None:
@@ -234,7 +285,7 @@ def model_params(ctx: JobContext, required: bool = True) -> DahlParams | None:
     path = Path(ctx.config.identify.model_file)
     if path.exists():
         params = load_model(path).params
-        ctx.state.model = {"params": params.to_dict(), "path": str(path), "source": "model file"}
+        ctx.state.model = dict(m or {}, params=params.to_dict(), path=str(path), source="model file")
         return params
     if required:
         raise DataError(f"{ctx.name}: no identified hysteresis model: run `piezo-hil identify` first "
