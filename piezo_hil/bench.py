@@ -625,9 +625,15 @@ def markdown(run: BenchRun) -> str:
               "true position that much ahead: on a 2.4 µm, 100 Hz sine, 2π·100 Hz·1.2 µm·1e-4 s ≈ 75 nm. "
               "One that lags (PID) is partly made up for by it. The thesis could only report the "
               "measured figures.",
-              "- The 'twin-tuned' harmonic row adds the even harmonics (the twin's loop is asymmetric, so "
-              "200 Hz dominates the residual) and adapts more slowly; the thesis's settings are in the row "
-              "above it.",
+              "- Settings. 'thesis's settings' rows use the thesis's printed θ̂(0) and gains, chosen for its "
+              "stage (k_u 0.7-1.2 µm/V); they are kept for reference. 'identified θ̂(0)' rows start from "
+              "θ̂1..θ̂3(0) = 1/(b0 k_u), 1/(τ b0 k_u), 1/(τ b0) of the identified step (§3.2.2) and the loop's "
+              "k_u (§3.3.1), with θ̂4(0) at rest where the stage starts: the configuration a tracking run "
+              "loads. The 'twin-tuned' harmonic row (k 3500, harmonics 1..9, each adapted on its basis turned "
+              "by the identified phase ψ_n of the path from v to e) is explained in docs/control.md.",
+              "- Sensor-noise floor vs e_F: the floor is the mean over windows of the largest deviation; e_F "
+              "is one window's, so a row at the floor scatters about it by a few tenths of a nm from seed to "
+              "seed.",
               "- PID at 10 kHz has no notch: the 5.6 kHz resonance is above the Nyquist frequency.",
               _cost_note(run),
               "- Table 3.3's MSE figures are as the thesis prints them (µm²): Bashash & Jalili's are about "
