@@ -246,13 +246,13 @@ class HarmonicTuning:
     harmonics 1..9 (odd and even: the twin's loop is asymmetric; 7 and 9 lie at and above the
     crossover), each adapted on the basis turned by ψ_n, the phase of the path from v to e at n·f
     from the identified dynamics (``harmonic_adapt_phases``), so that every resonator converges
-    whatever its frequency; slower θ̂1..θ̂3 adaptation than the thesis's (4, 4e5, 4e5), harmonic
+    whatever its frequency; slower θ̂1..θ̂3 adaptation than the thesis's (4, 4e5, 4e5), Γ 2e5 for the harmonics,
     amplitudes bounded at ±500 like the first pair of §4.5.1, θ̂(0) identified, θ̂4(0) at rest."""
 
     harmonics: tuple[int, ...] = tuple(range(1, 10))
     k: float = 3500.0
     gamma_theta: tuple[float, float, float, float] = (4.0, 4e5, 4e5, 2e6)
-    gamma_harmonic: float = 3e5
+    gamma_harmonic: float = 2e5
     amplitude_bound: float = 500.0
     eps: float = 1e10
     d_max: float = 500.0

@@ -145,8 +145,10 @@ SETTINGS = [
     Setting("twin-tuned 1..5 k 6000 (the old bench row)", **TUNED),
     Setting("twin-tuned 1..5, θ̂(0) identified", identified=True, **TUNED),
     Setting("twin-tuned 1..5, θ̂(0) identified, θ̂4(0) at rest", identified=True, rest=True, **TUNED),
-    Setting("bench's twin-tuned: 1..9 k 3500 Γ 4,4e5 γ4 2e6 Γh 3e5 ψ", hs=tuple(range(1, 10)), k=3500.0,
+    Setting("1..9 k 3500 Γ 4,4e5 γ4 2e6 Γh 3e5 ψ", hs=tuple(range(1, 10)), k=3500.0,
             g13=(4.0, 4e5, 4e5), g4=2e6, gh=3e5, identified=True, rest=True, lead=1.0),
+    Setting("bench's twin-tuned: same with Γh 2e5", hs=tuple(range(1, 10)), k=3500.0,
+            g13=(4.0, 4e5, 4e5), g4=2e6, gh=2e5, identified=True, rest=True, lead=1.0),
     Setting("  same without ψ (eq. 3.15 as printed)", hs=tuple(range(1, 10)), k=3500.0,
             g13=(4.0, 4e5, 4e5), g4=2e6, gh=3e5, identified=True, rest=True),
 ]
