@@ -280,18 +280,6 @@ def arc_time_twin(freq_hz: float, tuning: HarmonicTuning = TWIN_HARMONICS) -> Ca
     return make
 
 
-def arc_time_tuned(freq_hz: float) -> Callable[[RowContext], ARC]:
-    """Time harmonics 1..5 (even ones too: the twin's loop is asymmetric, so 200 Hz dominates the
-    error), slower adaptation (Γ = 4, 4e5, 4e5, 2e6, harmonics 3e5) and k = 6000."""
-    def make(_c: RowContext) -> ARC:
-        hs = (1, 2, 3, 4, 5)
-        cfg = ARCConfig.thesis_ch4(hs)
-        cfg = cfg.with_(k=6000.0, gamma=(4.0, 4e5, 4e5, 2e6) + (3e5,) * 10,
-                        theta_min=cfg.theta_min[:4] + (-500.0,) * 10, theta_max=cfg.theta_max[:4] + (500.0,) * 10)
-        return arc_time_harmonics(freq_hz, hs, cfg)
-    return make
-
-
 def arc_disp(span_um: float) -> Callable[[RowContext], ARC]:
     """§4.6, first harmonic of displacement over twice the span, Γ scaled for the larger regressor."""
     def make(_c: RowContext) -> ARC:

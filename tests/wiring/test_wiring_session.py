@@ -151,7 +151,8 @@ def test_bench_one_row_shortened(tmp_path: Path, monkeypatch: pytest.MonkeyPatch
     assert rc == 0, out
     assert "50.4 / 7.08 / 10.3" in out                 # the thesis's figures beside ours
     md = (tmp_path / "results.md").read_text()
-    assert "| 2.4 um 100 Hz sine, 50 kHz (Table 3.1) | ARC |" in md and "noise floor" in md
+    assert "| 2.4 um 100 Hz sine, 50 kHz (Table 3.1) | ARC, thesis's settings (§3.4.1) |" in md and "noise floor" in md
+    assert "| 2.4 um 100 Hz sine, 50 kHz (Table 3.1) | ARC, identified θ̂(0) |" in md
 
 
 def test_twin_serve_answers_a_bridge_and_stops_on_sigterm(tmp_path: Path) -> None:
