@@ -160,6 +160,8 @@ class ARC(LoggedTerms):
                               f"{4 + n_extra} (4 + {n_extra} basis functions)")
         self.cfg = cfg
         self.basis = basis
+        # a basis may adapt on its own regressor (a list it updates in place each tick)
+        self._adapt: list[float] | None = getattr(basis, "adapt", None)
         self.theta_names: tuple[str, ...] = BASE_THETA_NAMES + (basis.names if basis else ())
         self._lo = list(cfg.theta_min)
         self._hi = list(cfg.theta_max)
@@ -253,11 +255,8 @@ class ARC(LoggedTerms):
             lo_t = self._lo
             hi_t = self._hi
             ge = e * dt
-            if basis is None:
-                phi: Sequence[float] = (p0, p1, x2, 1.0)
-            else:
-                ad = getattr(basis, "adapt", None)   # a basis may adapt on its own regressor
-                phi = (p0, p1, x2, 1.0, *(ext if ad is None else ad))
+            ad = self._adapt
+            phi = (p0, p1, x2, 1.0) if basis is None else (p0, p1, x2, 1.0, *(ext if ad is None else ad))
             for i, p in enumerate(phi):
                 r = g[i] * p * ge
                 t = th[i]
