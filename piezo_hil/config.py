@@ -110,6 +110,13 @@ class IdentifyConfig:
     method: str = _f("robust", "fit method: robust (variable projection, no derivative of data) or derivative "
                                "(eq. 2.13-2.14)", choices=IDENTIFY_METHODS)
     model_file: str = _f(".piezo-hil/model.dahl.json", "where identify saves the model and later runs load it")
+    dynamics: bool = _f(False, "identify also the dynamics: §3.2.2's 2 V step from the initialised state at 0 V and "
+                               "k_u of a slow loop of the trajectory's span from trajectory.start_v, each after its "
+                               "own full-loop initialisation; saved to identify.controller_file")
+    controller_file: str = _f(".piezo-hil/controller.json",
+                              "the controller configuration saved from the dynamics identification (§3.2.2 step "
+                              "fit, k_u of the loop); tracking loads it when it exists (identified θ̂(0), "
+                              "arc_dahl's model driven at g_d = H⁻¹ y_d)")
 
 
 @dataclass
@@ -180,6 +187,10 @@ class ControllerConfig:
                              lo=0.0, hi=1e9, optional=True, live=True)
     harmonics: list[int] | None = _f(None, "harmonic orders n; thesis [1, 3, 5] in time (§4.5.1), [1] in "
                                            "displacement (§4.6.2)", lo=1, hi=50, optional=True)
+    harmonic_phase: str = _f("identified", "phase the time harmonics adapt on: identified (each pair on its basis "
+                                           "turned by the phase of the path from v to e at its frequency, from the "
+                                           "identified dynamics, when identify.controller_file holds them) or thesis "
+                                           "(eq. 3.15 as printed)", choices=("identified", "thesis"))
     displacement_period_um: float = _f(0.0, "period of the displacement harmonics (µm); 0: twice the span",
                                        lo=0.0, hi=1e4)
     filter_zeta: float = _f(1.0, "trajectory filter damping ζ (eq. 3.24)", lo=0.0, lo_open=True, hi=10.0)
