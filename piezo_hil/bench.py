@@ -240,6 +240,90 @@ def arc_disp(span_um: float) -> Callable[[RowContext], ARC]:
     return make
 
 
+# --- the pseudo-triangle, 9 µm, 10 µm and Table 3.3 rows: settings found on the twin ----------------
+# (``scripts/harmonics_study.py`` prints the sweeps they were chosen from; docs/control.md explains.)
+def _amplitudes_within(cfg: ARCConfig, bound: float) -> ARCConfig:
+    """All basis amplitudes within ±bound (§4.5.1 gives ±500, the last pair ±50)."""
+    m = cfg.n_params - 4
+    return cfg.with_(theta_min=cfg.theta_min[:4] + (-bound,) * m, theta_max=cfg.theta_max[:4] + (bound,) * m)
+
+
+def arc_time_twin(freq_hz: float, harmonics: Sequence[int], k: float, gamma: tuple[float, float, float, float],
+                  gamma_h: float, identified: bool = False) -> Callable[[RowContext], ARC]:
+    """ARC + time harmonics (§4.3) with settings tuned on the twin: §4.5.1's ε, d_max and bounds (every
+    amplitude within ±500), feedback gain ``k``, Γ = ``gamma`` for θ1..θ4 and ``gamma_h`` for every
+    amplitude, θ̂4(0) at rest at the start point; with ``identified``, θ̂1..θ̂3(0) from the identified
+    step and k_u of the row's loop (:meth:`RowContext.identified`)."""
+    hs = tuple(harmonics)
+
+    def make(c: RowContext) -> ARC:
+        cfg = _amplitudes_within(ARCConfig.thesis_ch4(hs), 500.0)
+        cfg = cfg.with_(k=k, gamma=tuple(gamma) + (gamma_h,) * (2 * len(hs)), theta4_at_rest=True)
+        return arc_time_harmonics(freq_hz, hs, c.identified(cfg) if identified else cfg)
+    return make
+
+
+def arc_disp_twin(span_um: float, harmonics: Sequence[int], k: float,
+                  identified: bool = False) -> Callable[[RowContext], ARC]:
+    """§4.6 with more displacement harmonics than the thesis's first one, at a lower k (the 9 µm
+    loop's steep mid-branch leaves §4.5.1's k = 8000 little margin); Γ as :func:`arc_disp`, θ̂4(0) at
+    rest; with ``identified``, θ̂1..θ̂3(0) from the identified step and k_u of the row's loop."""
+    hs = tuple(harmonics)
+
+    def make(c: RowContext) -> ARC:
+        s = (2.4 / span_um) ** 2
+        base = ARCConfig.thesis_ch4(tuple(range(1, len(hs) + 1)))
+        g = base.gamma
+        cfg = _amplitudes_within(base, 500.0).with_(
+            k=k, gamma=(g[0] * s, g[1] * s, g[2] * s, g[3]) + (2e5,) * (2 * len(hs)), theta4_at_rest=True)
+        return arc_displacement_harmonics(2.0 * span_um, hs, c.identified(cfg) if identified else cfg)
+    return make
+
+
+def _dahl_ff_config(c: RowContext, span_um: float, n_extra: int = 0) -> ARCConfig:
+    """:func:`arc_dahl`'s settings (chapter 3's, bounds from ku = (0.7, 1.2)·k of the model, Γ1..3
+    scaled by (2.4/span)²) with ``n_extra`` basis amplitudes (θ̂(0) = 0, ±500, Γ 1e5) appended."""
+    from piezo_hil.identification.dynamics import PhysicalRanges, arc_config_from_ranges
+
+    b = ARCConfig.thesis_ch3()
+    b = b.with_(theta0=b.theta0 + (0.0,) * n_extra, theta_min=b.theta_min + (-500.0,) * n_extra,
+                theta_max=b.theta_max + (500.0,) * n_extra, gamma=b.gamma + (1e5,) * n_extra)
+    p = c.params
+    return _scaled(arc_config_from_ranges(PhysicalRanges(ku=(0.7 * p.k, 1.2 * p.k), offset=1.0), b), span_um)
+
+
+def _dahl_ff(c: RowContext, cfg: ARCConfig, basis: Any = None) -> ARCFeedforward:
+    """ARC + Dahl FF with the model driven at g_d = H⁻¹ y_d of the identified step."""
+    model = DahlModel(c.params)
+    model.reset_initialised()           # the state the full-loop initialisation leaves
+    return ARCFeedforward(cfg, DisturbanceFeedforward.from_dahl(model), basis=basis, dynamics=c.dynamics())
+
+
+def arc_dahl_identified(span_um: float, k: float = 6000.0) -> Callable[[RowContext], ARC]:
+    """ARC + Dahl FF at g_d (:func:`arc_dahl` with ``dynamics``), θ̂1..θ̂3(0) from the identified step
+    and the slope the ARC sees once the hysteresis is fed forward, the model's k (so θ̂1(0) =
+    1/(b0 k) ≈ 0.55 instead of 1.6 clamped to θ1max ≈ 1.07), and θ̂4(0) at rest: both cut the
+    first-period transient, which is what Table 3.3's max error measures. Feedback gain ``k`` = 6000
+    instead of 7000: from the identified θ̂(0) the 7000 loop rings on the steep mid-branch (e_F 12-20
+    nm on (a), (b), 10 µm), 6000 keeps its margin (docs/control.md)."""
+    def make(c: RowContext) -> ARC:
+        cfg = c.identified(_dahl_ff_config(c, span_um), ku_um_per_v=c.params.k).with_(k=k, theta4_at_rest=True)
+        return _dahl_ff(c, cfg)
+    return make
+
+
+def arc_time_dahl(freq_hz: float, span_um: float, harmonics: Sequence[int], k: float) -> Callable[[RowContext], ARC]:
+    """ARC + Dahl FF at g_d (§3.5) with time harmonics (§4.3) on top: the model takes the hysteresis,
+    the harmonics what the model and the ARC leave of the periodic error. θ̂4(0) at rest."""
+    hs = tuple(harmonics)
+
+    def make(c: RowContext) -> ARC:
+        from piezo_hil.control.harmonic import TimeHarmonics
+        cfg = _dahl_ff_config(c, span_um, 2 * len(hs)).with_(k=k, theta4_at_rest=True)
+        return _dahl_ff(c, cfg, TimeHarmonics(freq_hz, hs))
+    return make
+
+
 def pid(rate_hz: int) -> Callable[[RowContext], PID]:
     """PI with a notch at the stage resonance (5.6 kHz) where the rate can carry it (below Nyquist)."""
     def make(_c: RowContext) -> PID:
@@ -277,8 +361,13 @@ TABLE_3_3 = {  # profile: (Bashash & Jalili max % / MSE, thesis ARC + Dahl FF ma
 TABLE_3_3_PERIODS = {"a": 4, "b": 2, "c": 10, "d": 5, "e": 20, "f": 10}   # 0.2-2 s of each profile
 
 
+_G9 = tuple(g * (2.4 / 9.0) ** 2 for g in (8.0, 8e5, 8e5)) + (2e6,)   # §4.5.1's Γ1..Γ4, Γ1..3 scaled to 9 µm
+
+
 def all_rows() -> list[Row]:
     sine = Sine(2.4, 100.0)
+    tri = PseudoTriangle(2.4, 50.0)
+    sine9 = Sine(9.0, 100.0)
     rows = [
         Row(T31, "ARC", arc_thesis, sine, 50_000, (50.4, 7.08, 10.3)),
         Row(T31, "ARC + Dahl FF", arc_dahl(2.4), sine, 50_000),
@@ -290,16 +379,28 @@ def all_rows() -> list[Row]:
         Row(T452, "ARC + time harmonics 1..5, twin-tuned", arc_time_tuned(100.0), sine, 10_000, (33.6, 4.36, 3.07)),
         Row(T452, "ARC", arc_thesis, sine, 10_000),
         Row(T452, "PI, no notch above Nyquist (baseline)", pid(10_000), sine, 10_000),
-        Row(TRI, "ARC + time harmonics 1,3,5", arc_time(50.0), PseudoTriangle(2.4, 50.0), 10_000,
-            (None, None, 7.22)),
-        Row(TRI, "ARC", arc_thesis, PseudoTriangle(2.4, 50.0), 10_000),
-        Row(D9, "ARC + displacement harmonic 1", arc_disp(9.0), Sine(9.0, 100.0), 10_000, (None, None, 23.0),
+        Row(TRI, "ARC + time harmonics 1,3,5, thesis's settings", arc_time(50.0), tri, 10_000, (None, None, 7.22)),
+        Row(TRI, "ARC + time harmonics 1,3,…,11, twin-tuned, identified θ̂(0)",
+            arc_time_twin(50.0, (1, 3, 5, 7, 9, 11), 6000.0, (4.0, 4e5, 4e5, 5e5), 1e5, identified=True),
+            tri, 10_000, (None, None, 7.22)),
+        Row(TRI, "ARC + time harmonics 1,3,…,7 + Dahl FF at g_d, twin-tuned",
+            arc_time_dahl(50.0, tri.span_um, (1, 3, 5, 7), 6000.0), tri, 10_000, (None, None, 7.22), needs_dynamics=True),
+        Row(TRI, "ARC", arc_thesis, tri, 10_000),
+        Row(D9, "ARC + displacement harmonic 1, thesis's settings", arc_disp(9.0), sine9, 10_000, (None, None, 23.0),
             start_v=-2.0, anchor_offset_um=1.5),
-        Row(D9, "ARC", arc_span(9.0), Sine(9.0, 100.0), 10_000, start_v=-2.0, anchor_offset_um=1.5),
+        Row(D9, "ARC + displacement harmonics 1,2,3, twin-tuned", arc_disp_twin(9.0, (1, 2, 3), 7000.0), sine9,
+            10_000, (None, None, 23.0), start_v=-2.0, anchor_offset_um=1.5),
+        Row(D9, "ARC + time harmonics 1..5, twin-tuned", arc_time_twin(100.0, (1, 2, 3, 4, 5), 4000.0, _G9, 2e5),
+            sine9, 10_000, (None, None, 23.0), start_v=-2.0, anchor_offset_um=1.5),
+        Row(D9, "ARC + Dahl FF at g_d = H⁻¹ y_d", arc_dahl(9.0, dynamics=True), sine9, 10_000, (None, None, 23.0),
+            start_v=-2.0, anchor_offset_um=1.5, needs_dynamics=True),
+        Row(D9, "ARC", arc_span(9.0), sine9, 10_000, start_v=-2.0, anchor_offset_um=1.5),
         Row(S10, "ARC + Dahl FF", arc_dahl(10.0), Sine(10.0, 100.0), 50_000, (None, None, 16.0),
             start_v=-2.0, anchor_offset_um=1.5),
         Row(S10, "ARC + Dahl FF at g_d = H⁻¹ y_d", arc_dahl(10.0, dynamics=True), Sine(10.0, 100.0), 50_000, (None, None, 16.0),
             start_v=-2.0, anchor_offset_um=1.5, needs_dynamics=True),
+        Row(S10, "ARC + Dahl FF at g_d, identified θ̂(0)", arc_dahl_identified(10.0), Sine(10.0, 100.0), 50_000,
+            (None, None, 16.0), start_v=-2.0, anchor_offset_um=1.5, needs_dynamics=True),
         Row(S10, "ARC", arc_span(10.0), Sine(10.0, 100.0), 50_000, start_v=-2.0, anchor_offset_um=1.5),
         Row(S10, "SMC + Dahl inverse (baseline)", smc_dahl, Sine(10.0, 100.0), 50_000,
             start_v=-2.0, anchor_offset_um=1.5),
@@ -311,6 +412,8 @@ def all_rows() -> list[Row]:
         per = TABLE_3_3_PERIODS[prof]
         rows.append(Row(case, "ARC + Dahl FF", arc_dahl(span), traj, 50_000, start_v=-2.0, anchor_offset_um=1.5,
                         table33=(bj, th), periods=per))
+        rows.append(Row(case, "ARC + Dahl FF at g_d, identified θ̂(0)", arc_dahl_identified(span), traj, 50_000,
+                        start_v=-2.0, anchor_offset_um=1.5, table33=(bj, th), periods=per, needs_dynamics=True))
         rows.append(Row(case, "SMC + Dahl inverse (baseline)", smc_dahl, traj, 50_000, start_v=-2.0,
                         anchor_offset_um=1.5, table33=(bj, th), periods=per))
     return rows

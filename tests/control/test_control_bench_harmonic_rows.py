@@ -1,0 +1,159 @@
+"""The benchmark's pseudo-triangle, 9 µm, 10 µm and Table 3.3 rows: each builds the controller its
+label and docstring say, from what was identified; and ARC + Dahl feedforward takes a harmonic
+basis on top (the time harmonics pick up what the model leaves)."""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+
+from piezo_hil import bench
+from piezo_hil.control.arc import ARC, ARCConfig, ARCFeedforward, DisturbanceFeedforward, StageDynamicsInverse
+from piezo_hil.control.harmonic import DisplacementHarmonics, TimeHarmonics
+from piezo_hil.control.model_plant import ModelParams, ModelPlant
+from piezo_hil.control.trajectory_filter import TrajectoryFilter
+from piezo_hil.identification.dynamics import StepFit, theta0_from
+from piezo_hil.models.dahl import THESIS_PARAMS, DahlModel
+from piezo_hil.procedures.build import trajectory_span_um
+
+FIT = StepFit(gain_um=3.11, fast_fraction=0.82, tau1_s=1.56e-4, tau2_s=2.44e-3, delay_s=1.03e-4,
+              rms_residual_um=0.015, step_v=2.0)
+KU = 1.21   # µm/V: what loop_slope gives for the triangle's 2.7 µm loop on the twin
+
+
+class _Bench:
+    """Stands in for BenchContext: what was identified, without a twin."""
+
+    params = THESIS_PARAMS
+
+    def __init__(self) -> None:
+        self.ku_asked: list[tuple[int, float, float]] = []
+
+    def step_fit(self) -> StepFit:
+        return FIT
+
+    def ku(self, rate_hz: int, start_v: float, span_um: float) -> float:
+        self.ku_asked.append((rate_hz, start_v, span_um))
+        return KU
+
+
+def row(case: str, controller: str) -> bench.Row:
+    rows = [r for r in bench.all_rows() if r.case == case and r.controller == controller]
+    assert len(rows) == 1, [f"{r.case} | {r.controller}" for r in bench.all_rows() if r.case == case]
+    return rows[0]
+
+
+def build(r: bench.Row) -> tuple[Any, _Bench]:
+    fake = _Bench()
+    ctx = bench.RowContext(fake, r.rate_hz, r.start_v, trajectory_span_um(r.traj))  # type: ignore[arg-type]
+    return r.make(ctx), fake
+
+
+def clamped(th: tuple[float, ...], cfg: ARCConfig) -> tuple[float, ...]:
+    return tuple(min(max(t, lo), hi) for t, lo, hi in zip(th, cfg.theta_min, cfg.theta_max))
+
+
+def test_thesis_settings_rows_keep_the_thesis_settings() -> None:
+    tri, _ = build(row(bench.TRI, "ARC + time harmonics 1,3,5, thesis's settings"))
+    assert tri.cfg == ARCConfig.thesis_ch4((1, 3, 5))
+    assert isinstance(tri.basis, TimeHarmonics) and tri.basis.harmonics == (1, 3, 5) and tri.basis.freq_hz == 50.0
+    d9, _ = build(row(bench.D9, "ARC + displacement harmonic 1, thesis's settings"))
+    assert isinstance(d9.basis, DisplacementHarmonics)
+    assert d9.basis.harmonics == (1,) and d9.basis.period_um == 18.0   # one cycle of a 9 µm sine travels 18 µm
+    assert d9.cfg.k == 8000.0 and d9.cfg.theta0[:4] == (1.6, 600.0, 600.0, 0.0)
+
+
+def test_twin_tuned_triangle_row_uses_the_identified_theta0_of_its_loop() -> None:
+    r = row(bench.TRI, "ARC + time harmonics 1,3,…,11, twin-tuned, identified θ̂(0)")
+    ctrl, fake = build(r)
+    assert isinstance(ctrl, ARC) and not isinstance(ctrl, ARCFeedforward)
+    assert ctrl.basis.harmonics == (1, 3, 5, 7, 9, 11) and ctrl.basis.freq_hz == 50.0
+    cfg = ctrl.cfg
+    assert fake.ku_asked == [(10_000, 0.0, r.traj.span_um)]           # k_u of the row's own loop
+    assert cfg.theta0[:3] == clamped(theta0_from(FIT, KU)[:3], cfg)
+    assert cfg.theta0[4:] == (0.0,) * 12 and cfg.theta4_at_rest
+    assert cfg.k == 6000.0 and cfg.gamma == (4.0, 4e5, 4e5, 5e5) + (1e5,) * 12
+    assert cfg.theta_min[4:] == (-500.0,) * 12 and cfg.theta_max[4:] == (500.0,) * 12
+    assert (cfg.eps, cfg.d_max) == (1e10, 500.0)                        # §4.5.1's
+
+
+def test_dahl_rows_drive_the_model_at_g_d_and_say_so() -> None:
+    t33 = row("Table 3.3 profile (e), 50 kHz", "ARC + Dahl FF at g_d, identified θ̂(0)")
+    assert t33.needs_dynamics
+    ctrl, fake = build(t33)
+    assert isinstance(ctrl, ARCFeedforward) and isinstance(ctrl.dynamics, StageDynamicsInverse)
+    assert ctrl.basis is None and fake.ku_asked == []                   # k_u is the model's k, not a loop's
+    want = theta0_from(FIT, THESIS_PARAMS.k)
+    assert ctrl.cfg.theta0[:3] == clamped(want[:3], ctrl.cfg)
+    assert math.isclose(ctrl.cfg.theta0[0], 1.0 / (FIT.fast_fraction * THESIS_PARAMS.k))   # inside the bounds
+    assert ctrl.cfg.k == 6000.0 and ctrl.cfg.theta4_at_rest
+
+    tri = row(bench.TRI, "ARC + time harmonics 1,3,…,7 + Dahl FF at g_d, twin-tuned")
+    assert tri.needs_dynamics
+    ctrl, _ = build(tri)
+    assert isinstance(ctrl, ARCFeedforward) and isinstance(ctrl.dynamics, StageDynamicsInverse)
+    assert isinstance(ctrl.basis, TimeHarmonics) and ctrl.basis.harmonics == (1, 3, 5, 7)
+    assert ctrl.cfg.n_params == 12 and ctrl.cfg.k == 6000.0 and ctrl.cfg.gamma[4:] == (1e5,) * 8
+
+    for case in (bench.D9, bench.S10):
+        r = row(case, "ARC + Dahl FF at g_d = H⁻¹ y_d")
+        assert r.needs_dynamics and isinstance(build(r)[0].dynamics, StageDynamicsInverse)
+
+
+def test_every_harmonic_row_states_its_settings() -> None:
+    """A row whose settings are not the thesis's says how they were found."""
+    for r in bench.all_rows():
+        if r.case in (bench.TRI, bench.D9) and "harmonic" in r.controller:
+            assert "thesis's settings" in r.controller or "twin-tuned" in r.controller, r.controller
+
+
+# --- ARC + Dahl feedforward with a harmonic basis on top --------------------------------------------
+FS = 50_000
+P = ModelParams(b0=0.82, ku=1.2, tau_s=2.36e-3)
+
+
+def _reference(n: int, amp: float = 4.0) -> list[tuple[float, float, float]]:
+    w = 2 * math.pi * 100
+    f = TrajectoryFilter()
+    f.reset(0.0, 0.0, 0.0, 0.0)
+    return [tuple(f.step(amp * (1 - math.cos(w * i / FS)), amp * w * math.sin(w * i / FS),
+                         amp * w * w * math.cos(w * i / FS), 1 / FS)) for i in range(n)]
+
+
+def test_time_harmonics_on_top_of_dahl_feedforward_take_what_the_model_leaves() -> None:
+    """The plant's hysteresis acts on g (before the dynamics, eq. 3.1); the Dahl model driven at y_d
+    predicts it out of phase. Time harmonics added to ARC + FF remove a good part of the rest."""
+    ref = _reference(20 * FS // 100)
+    tau, b0 = P.tau_s, P.b0
+    g, gs = ref[0][0], []
+    for r in ref:                                  # g + b0 τ ġ = y_d + τ ẏ_d
+        gs.append(g)
+        g += (r[0] + tau * r[1] - g) / (b0 * tau) / FS
+    truth = DahlModel(THESIS_PARAMS)
+    truth.reset_initialised(0.0)
+    uh = truth.hysteretic_v(np.array(gs))
+
+    def e_f(hs: tuple[int, ...]) -> tuple[float, ARCFeedforward]:
+        m = 2 * len(hs)
+        b = ARCConfig.thesis_ch3()
+        cfg = b.with_(theta0=b.theta0 + (0.0,) * m, theta_min=(0.9, 180.0, 220.0, -3000.0) + (-500.0,) * m,
+                      theta_max=(2.4, 2400.0, 1670.0, 3000.0) + (500.0,) * m, gamma=b.gamma + (1e6,) * m, k=6000.0)
+        model = DahlModel(THESIS_PARAMS)
+        model.reset_initialised(0.0)
+        ctrl = ARCFeedforward(cfg, DisturbanceFeedforward.from_dahl(model), basis=TimeHarmonics(100.0, hs) if hs else None)
+        plant = ModelPlant(P, d_fn=lambda t: -P.ku * float(uh[min(int(round(t * FS)), len(uh) - 1)]))
+        y = plant.settle(0.0)
+        ctrl.reset(y, 0.0)
+        es = []
+        for r in ref:
+            es.append(y - r[0])
+            y = plant.step(ctrl.step(y, r, 1 / FS), 1 / FS)
+        return max(abs(e) for e in es[-2 * FS // 100:]), ctrl
+
+    alone, _ = e_f(())
+    with_h, ctrl = e_f((1, 2, 3, 4, 5))
+    assert with_h < 0.7 * alone, (with_h, alone)
+    assert any(abs(a) > 1.0 for a in ctrl.theta[4:])                   # the amplitudes did adapt
+    assert all(lo <= t <= hi for t, lo, hi in zip(ctrl.theta, ctrl.cfg.theta_min, ctrl.cfg.theta_max))
