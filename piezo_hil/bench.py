@@ -394,6 +394,8 @@ def all_rows() -> list[Row]:
             sine9, 10_000, (None, None, 23.0), start_v=-2.0, anchor_offset_um=1.5),
         Row(D9, "ARC + Dahl FF at g_d = H⁻¹ y_d", arc_dahl(9.0, dynamics=True), sine9, 10_000, (None, None, 23.0),
             start_v=-2.0, anchor_offset_um=1.5, needs_dynamics=True),
+        Row(D9, "ARC + Dahl FF at g_d, identified θ̂(0)", arc_dahl_identified(9.0), sine9, 10_000, (None, None, 23.0),
+            start_v=-2.0, anchor_offset_um=1.5, needs_dynamics=True),
         Row(D9, "ARC", arc_span(9.0), sine9, 10_000, start_v=-2.0, anchor_offset_um=1.5),
         Row(S10, "ARC + Dahl FF", arc_dahl(10.0), Sine(10.0, 100.0), 50_000, (None, None, 16.0),
             start_v=-2.0, anchor_offset_um=1.5),
