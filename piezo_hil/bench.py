@@ -248,7 +248,7 @@ def _amplitudes_within(cfg: ARCConfig, bound: float) -> ARCConfig:
     return cfg.with_(theta_min=cfg.theta_min[:4] + (-bound,) * m, theta_max=cfg.theta_max[:4] + (bound,) * m)
 
 
-def arc_time_twin(freq_hz: float, harmonics: Sequence[int], k: float, gamma: tuple[float, float, float, float],
+def arc_time_plain(freq_hz: float, harmonics: Sequence[int], k: float, gamma: tuple[float, float, float, float],
                   gamma_h: float, identified: bool = False) -> Callable[[RowContext], ARC]:
     """ARC + time harmonics (§4.3) with settings tuned on the twin: §4.5.1's ε, d_max and bounds (every
     amplitude within ±500), feedback gain ``k``, Γ = ``gamma`` for θ1..θ4 and ``gamma_h`` for every
@@ -381,7 +381,7 @@ def all_rows() -> list[Row]:
         Row(T452, "PI, no notch above Nyquist (baseline)", pid(10_000), sine, 10_000),
         Row(TRI, "ARC + time harmonics 1,3,5, thesis's settings", arc_time(50.0), tri, 10_000, (None, None, 7.22)),
         Row(TRI, "ARC + time harmonics 1,3,…,11, twin-tuned, identified θ̂(0)",
-            arc_time_twin(50.0, (1, 3, 5, 7, 9, 11), 6000.0, (4.0, 4e5, 4e5, 5e5), 1e5, identified=True),
+            arc_time_plain(50.0, (1, 3, 5, 7, 9, 11), 6000.0, (4.0, 4e5, 4e5, 5e5), 1e5, identified=True),
             tri, 10_000, (None, None, 7.22)),
         Row(TRI, "ARC + time harmonics 1,3,…,7 + Dahl FF at g_d, twin-tuned",
             arc_time_dahl(50.0, tri.span_um, (1, 3, 5, 7), 6000.0), tri, 10_000, (None, None, 7.22), needs_dynamics=True),
@@ -390,7 +390,7 @@ def all_rows() -> list[Row]:
             start_v=-2.0, anchor_offset_um=1.5),
         Row(D9, "ARC + displacement harmonics 1,2,3, twin-tuned", arc_disp_twin(9.0, (1, 2, 3), 7000.0), sine9,
             10_000, (None, None, 23.0), start_v=-2.0, anchor_offset_um=1.5),
-        Row(D9, "ARC + time harmonics 1..5, twin-tuned", arc_time_twin(100.0, (1, 2, 3, 4, 5), 4000.0, _G9, 2e5),
+        Row(D9, "ARC + time harmonics 1..5, twin-tuned", arc_time_plain(100.0, (1, 2, 3, 4, 5), 4000.0, _G9, 2e5),
             sine9, 10_000, (None, None, 23.0), start_v=-2.0, anchor_offset_um=1.5),
         Row(D9, "ARC + Dahl FF at g_d = H⁻¹ y_d", arc_dahl(9.0, dynamics=True), sine9, 10_000, (None, None, 23.0),
             start_v=-2.0, anchor_offset_um=1.5, needs_dynamics=True),

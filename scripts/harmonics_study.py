@@ -45,10 +45,10 @@ def tri_rows() -> list[B.Row]:
         for k in (5000.0, 6000.0, 8000.0):
             for ident in (False, True):
                 rows.append(row(f"{name}, k {k:g}, Γ (4, 4e5, 4e5, 5e5 | 1e5){', θ̂(0) id' if ident else ''}",
-                                B.arc_time_twin(50.0, hs, k, G_TRI, 1e5, identified=ident)))
+                                B.arc_time_plain(50.0, hs, k, G_TRI, 1e5, identified=ident)))
     for hs in ((1, 3, 5, 7, 9, 11),):
         for g in ((2.0, 2e5, 2e5, 5e5), (4.0, 4e5, 4e5, 2e6), (2.0, 2e5, 2e5, 2e6)):
-            rows.append(row(f"1,3,…,11, k 6000, Γ {g} | 1e5, θ̂(0) id", B.arc_time_twin(50.0, hs, 6000.0, g, 1e5, True)))
+            rows.append(row(f"1,3,…,11, k 6000, Γ {g} | 1e5, θ̂(0) id", B.arc_time_plain(50.0, hs, 6000.0, g, 1e5, True)))
     rows.append(row("Dahl FF at g_d, no harmonics", B.arc_dahl(TRI.span_um, dynamics=True), True))
     for hs in ((1, 3, 5), (1, 2, 3, 4, 5), (1, 3, 5, 7), tuple(range(1, 8))):
         for k in (6000.0, 8000.0):
@@ -70,7 +70,7 @@ def d9_rows() -> list[B.Row]:
     for hs in ((1, 2, 3, 4, 5), tuple(range(1, 8))):
         for k in (4000.0, 5000.0, 6000.0):
             for gh in (1e5, 2e5):
-                rows.append(row(f"time {hs}, k {k:g}, Γh {gh:g}", B.arc_time_twin(100.0, hs, k, B._G9, gh)))
+                rows.append(row(f"time {hs}, k {k:g}, Γh {gh:g}", B.arc_time_plain(100.0, hs, k, B._G9, gh)))
     rows.append(row("Dahl FF at g_d (S10's settings)", B.arc_dahl(9.0, dynamics=True), True))
     rows.append(row("Dahl FF at g_d, identified θ̂(0), k 6000", B.arc_dahl_identified(9.0), True))
     return rows
