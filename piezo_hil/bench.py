@@ -425,7 +425,12 @@ TABLE_3_3 = {  # profile: (Bashash & Jalili max % / MSE, thesis ARC + Dahl FF ma
 TABLE_3_3_PERIODS = {"a": 4, "b": 2, "c": 10, "d": 5, "e": 20, "f": 10}   # 0.2-2 s of each profile
 
 
-_G9 = tuple(g * (2.4 / 9.0) ** 2 for g in (8.0, 8e5, 8e5)) + (2e6,)   # §4.5.1's Γ1..Γ4, Γ1..3 scaled to 9 µm
+_G9 = (8.0 * (2.4 / 9.0) ** 2, 8e5 * (2.4 / 9.0) ** 2, 8e5 * (2.4 / 9.0) ** 2, 2e6)   # §4.5.1's Γ1..4, Γ1..3 scaled to 9 µm
+# :class:`HarmonicTuning` (ψ_n-turned adaptation) for the pseudo-triangle: its sharp turnarounds need odd
+# harmonics far above the crossover (to 19, 950 Hz), which ψ_n lets converge; the amplitudes adapt slower
+# (1e5) than the sine's. For the 9 µm sine: harmonics 1..5 (1..9 diverge there), Γ1..3 scaled to 9 µm.
+TRI_HARMONICS = HarmonicTuning(harmonics=tuple(range(1, 20, 2)), k=3500.0, gamma_harmonic=1e5)
+D9_HARMONICS = HarmonicTuning(harmonics=(1, 2, 3, 4, 5), k=3500.0, gamma_theta=_G9, gamma_harmonic=3e5)
 
 
 def all_rows() -> list[Row]:
@@ -450,9 +455,8 @@ def all_rows() -> list[Row]:
         Row(T452, "ARC, identified θ̂(0)", arc_identified, sine, 10_000),
         Row(T452, "PI, no notch above Nyquist (baseline)", pid(10_000), sine, 10_000),
         Row(TRI, "ARC + time harmonics 1,3,5, thesis's settings", arc_time(50.0), tri, 10_000, (None, None, 7.22)),
-        Row(TRI, "ARC + time harmonics 1,3,…,11, twin-tuned, identified θ̂(0)",
-            arc_time_plain(50.0, (1, 3, 5, 7, 9, 11), 6000.0, (4.0, 4e5, 4e5, 5e5), 1e5, identified=True),
-            tri, 10_000, (None, None, 7.22)),
+        Row(TRI, "ARC + time harmonics 1,3,…,19, twin-tuned, identified θ̂(0) and ψ_n",
+            arc_time_twin(50.0, TRI_HARMONICS), tri, 10_000, (None, None, 7.22)),
         Row(TRI, "ARC + time harmonics 1,3,…,7 + Dahl FF at g_d, twin-tuned",
             arc_time_dahl(50.0, tri.span_um, (1, 3, 5, 7), 6000.0), tri, 10_000, (None, None, 7.22), needs_dynamics=True),
         Row(TRI, "ARC", arc_thesis, tri, 10_000),
@@ -460,7 +464,7 @@ def all_rows() -> list[Row]:
             start_v=-2.0, anchor_offset_um=1.5),
         Row(D9, "ARC + displacement harmonics 1,2,3, twin-tuned", arc_disp_twin(9.0, (1, 2, 3), 7000.0), sine9,
             10_000, (None, None, 23.0), start_v=-2.0, anchor_offset_um=1.5),
-        Row(D9, "ARC + time harmonics 1..5, twin-tuned", arc_time_plain(100.0, (1, 2, 3, 4, 5), 4000.0, _G9, 2e5),
+        Row(D9, "ARC + time harmonics 1..5, twin-tuned, identified θ̂(0) and ψ_n", arc_time_twin(100.0, D9_HARMONICS),
             sine9, 10_000, (None, None, 23.0), start_v=-2.0, anchor_offset_um=1.5),
         Row(D9, "ARC + Dahl FF at g_d = H⁻¹ y_d", arc_dahl(9.0, dynamics=True), sine9, 10_000, (None, None, 23.0),
             start_v=-2.0, anchor_offset_um=1.5, needs_dynamics=True),

@@ -13,7 +13,8 @@ rest (noise and what the loop adds), and the amplitudes of the periodic part's f
 (nm). Table 3.3 rows: max error in % of the range and sqrt(MSE) in nm beside the thesis's.
 
 Parts: tri (50 Hz pseudo-triangle, §4.5.2), d9 (9 µm 100 Hz sine, §4.6.2), t33 (Table 3.3),
-s10 (10 µm 100 Hz sine, §3.5.1).
+s10 (10 µm 100 Hz sine, §3.5.1), d9span (the best any displacement- or time-harmonic amplitudes
+could do on the 9 µm sine: a least-squares bound through the linearised loop).
 """
 
 from __future__ import annotations
@@ -37,18 +38,27 @@ def tri_rows() -> list[B.Row]:
     def row(name: str, make: object, dyn: bool = False) -> B.Row:
         return B.Row("tri", name, make, TRI, 10_000, needs_dynamics=dyn)  # type: ignore[arg-type]
 
+    odd = {n: tuple(range(1, n + 1, 2)) for n in (5, 7, 11, 13, 15, 19, 23, 29)}
     rows = [row("ARC, ch. 3 settings", B.arc_thesis),
             row("1,3,5, thesis's settings", B.arc_time(50.0))]
-    sets = {"1,3,5": (1, 3, 5), "1,3,5,7": (1, 3, 5, 7), "1,3,…,11": (1, 3, 5, 7, 9, 11),
-            "1,3,…,13": (1, 3, 5, 7, 9, 11, 13), "1..9": tuple(range(1, 10))}
-    for name, hs in sets.items():
+    # adapted on the plain basis (the thesis's eq. 3.15)
+    for name, hs in (("odd to 5", odd[5]), ("odd to 7", odd[7]), ("odd to 11", odd[11]), ("odd to 13", odd[13]),
+                     ("1..9", tuple(range(1, 10)))):
         for k in (5000.0, 6000.0, 8000.0):
-            for ident in (False, True):
-                rows.append(row(f"{name}, k {k:g}, Γ (4, 4e5, 4e5, 5e5 | 1e5){', θ̂(0) id' if ident else ''}",
-                                B.arc_time_plain(50.0, hs, k, G_TRI, 1e5, identified=ident)))
-    for hs in ((1, 3, 5, 7, 9, 11),):
-        for g in ((2.0, 2e5, 2e5, 5e5), (4.0, 4e5, 4e5, 2e6), (2.0, 2e5, 2e5, 2e6)):
-            rows.append(row(f"1,3,…,11, k 6000, Γ {g} | 1e5, θ̂(0) id", B.arc_time_plain(50.0, hs, 6000.0, g, 1e5, True)))
+            rows.append(row(f"plain, {name}, k {k:g}, Γ (4, 4e5, 4e5, 5e5 | 1e5), θ̂(0) id",
+                            B.arc_time_plain(50.0, hs, k, G_TRI, 1e5, identified=True)))
+    rows.append(row("plain, odd to 11, k 6000, Γ (4, 4e5, 4e5, 5e5 | 1e5), thesis's θ̂(0)",
+                    B.arc_time_plain(50.0, odd[11], 6000.0, G_TRI, 1e5)))
+    # each pair adapted on its basis turned by ψ_n (HarmonicTuning, arc_time_twin)
+    for name, hs in (("odd to 11", odd[11]), ("odd to 15", odd[15]), ("odd to 19", odd[19]), ("odd to 23", odd[23]),
+                     ("odd to 29", odd[29]), ("1..9", tuple(range(1, 10))), ("1..15", tuple(range(1, 16)))):
+        for k in (3500.0, 5000.0):
+            for g4 in (5e5, 2e6):
+                rows.append(row(f"ψ_n, {name}, k {k:g}, Γ4 {g4:g}, Γh 1e5",
+                                B.arc_time_twin(50.0, B.HarmonicTuning(harmonics=hs, k=k, gamma_harmonic=1e5,
+                                                                       gamma_theta=(4.0, 4e5, 4e5, g4)))))
+    rows.append(row("ψ_n, odd to 19, k 3500, Γ4 2e6, Γh 3e5",
+                    B.arc_time_twin(50.0, B.HarmonicTuning(harmonics=odd[19], k=3500.0, gamma_harmonic=3e5))))
     rows.append(row("Dahl FF at g_d, no harmonics", B.arc_dahl(TRI.span_um, dynamics=True), True))
     for hs in ((1, 3, 5), (1, 2, 3, 4, 5), (1, 3, 5, 7), tuple(range(1, 8))):
         for k in (6000.0, 8000.0):
@@ -70,7 +80,13 @@ def d9_rows() -> list[B.Row]:
     for hs in ((1, 2, 3, 4, 5), tuple(range(1, 8))):
         for k in (4000.0, 5000.0, 6000.0):
             for gh in (1e5, 2e5):
-                rows.append(row(f"time {hs}, k {k:g}, Γh {gh:g}", B.arc_time_plain(100.0, hs, k, B._G9, gh)))
+                rows.append(row(f"time plain {hs}, k {k:g}, Γh {gh:g}", B.arc_time_plain(100.0, hs, k, B._G9, gh)))
+    for hs in ((1, 2, 3, 4, 5), tuple(range(1, 8)), tuple(range(1, 10))):
+        for k in (3000.0, 3500.0, 4000.0, 5000.0):
+            for gh in (2e5, 3e5):
+                rows.append(row(f"time ψ_n {hs}, k {k:g}, Γh {gh:g}, θ̂(0) id",
+                                B.arc_time_twin(100.0, B.HarmonicTuning(harmonics=hs, k=k, gamma_theta=B._G9,
+                                                                        gamma_harmonic=gh))))
     rows.append(row("Dahl FF at g_d (S10's settings)", B.arc_dahl(9.0, dynamics=True), True))
     rows.append(row("Dahl FF at g_d, identified θ̂(0), k 6000", B.arc_dahl_identified(9.0), True))
     return rows
@@ -101,7 +117,57 @@ def s10_rows() -> list[B.Row]:
             row("Dahl FF at g_d, θ̂(0) id, k 6000", B.arc_dahl_identified(10.0, 6000.0), True)]
 
 
-PARTS = {"tri": tri_rows, "d9": d9_rows, "t33": t33_rows, "s10": s10_rows}
+def _frozen_disp(k: float) -> object:
+    """§4.6's row with the displacement amplitudes frozen at 0 (Γ = 0): the error it leaves is what
+    a basis would have to cancel."""
+    def make(c: B.RowContext) -> object:
+        ctrl = B.arc_disp_twin(9.0, (1,), k)(c)
+        return type(ctrl)(ctrl.cfg.with_(gamma=ctrl.cfg.gamma[:4] + (0.0, 0.0)), ctrl.basis)
+    return make
+
+
+def d9span_rows() -> list[B.Row]:
+    return [B.Row("d9span", f"no basis (amplitudes frozen), k {k:g}", _frozen_disp(k), S9, 10_000, start_v=-2.0,
+                  anchor_offset_um=1.5, needs_dynamics=True) for k in (7000.0, 8000.0)]
+
+
+def span_bound(rr: B.RowResult, ctx: B.BenchContext) -> str:
+    """The best any amplitudes of a basis could do: the mean period's error e0, the basis functions
+    passed through the linearised path from v to e (step fit × k_u, the ARC's integrator and
+    feedback, as ``harmonic_adapt_phases``), least squares. Displacement harmonics 1..3 against
+    time harmonics 1..5."""
+    res, r = rr.extra["result"], rr.row
+    n, dt = int(round(r.traj.period_s * r.rate_hz)), 1.0 / r.rate_hz
+    e0 = ((res.y_um - res.yd_um) * 1e3)[-10 * n:].reshape(10, n).mean(axis=0)
+    fit, ku = ctx.step_fit(), ctx.ku(r.rate_hz, r.start_v, 9.0)
+    ctrl = r.make(ctx.row(r))
+    cfg = ctrl.cfg
+    a, t1, t2, td = fit.fast_fraction, fit.tau1_s, fit.tau2_s, fit.delay_s
+
+    def path(w: float) -> complex:
+        s, z = 1j * w, complex(math.cos(w * dt), math.sin(w * dt))
+        p = ku * complex(math.cos(-w * td), math.sin(-w * td)) * (a / (1 + s * t1) + (1 - a) / (1 + s * t2))
+        integ = dt / (z - 1.0 + cfg.theta0[2] * dt)
+        c = cfg.k - cfg.theta0[1] + cfg.gamma[3] * dt / (z - 1.0)
+        return p * integ / (1.0 + p * integ * c)
+
+    f = np.fft.rfftfreq(n, dt)
+    hf = np.array([path(2 * math.pi * max(x, 1e-3)) for x in f])
+    yd_dot = np.gradient(res.yd_um, dt)[-n:]
+    s_um = np.cumsum(np.abs(yd_dot)) * dt
+    t = np.arange(n) * dt
+    out = []
+    for name, basis in (("displacement 1", [np.cos(s_um * 2 * math.pi / 18.0), np.sin(s_um * 2 * math.pi / 18.0)]),
+                        ("displacement 1..3", [g(m * s_um * 2 * math.pi / 18.0) for m in (1, 2, 3) for g in (np.cos, np.sin)]),
+                        ("time 1..5", [g(2 * math.pi * 100.0 * m * t) for m in range(1, 6) for g in (np.cos, np.sin)])):
+        cols = [np.fft.irfft(np.fft.rfft(b) * hf, n) * 1e3 for b in [np.ones(n)] + basis]
+        th = np.linalg.lstsq(np.array(cols).T, e0, rcond=None)[0]
+        left = e0 - np.array(cols).T @ th
+        out.append(f"{name}: max {np.abs(left).max():.0f} rms {left.std():.0f}")
+    return f"e0 max {np.abs(e0).max():.0f} nm; best amplitudes leave " + ", ".join(out)
+
+
+PARTS = {"tri": tri_rows, "d9": d9_rows, "t33": t33_rows, "s10": s10_rows, "d9span": d9span_rows}
 
 
 def decompose(res: object, period_s: float, rate_hz: int, n_periods: int = 10, n_harm: int = 12) -> str:
@@ -147,6 +213,8 @@ def main(argv: list[str] | None = None) -> int:
             res = rr.extra.get("result")
             if res is not None and r.traj.period_s:
                 line += " | " + decompose(res, r.traj.period_s, r.rate_hz)
+            if part == "d9span" and run.context is not None:
+                line += "\n    " + span_bound(rr, run.context)
             print(line, flush=True)
     return 0
 

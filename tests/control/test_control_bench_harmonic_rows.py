@@ -65,18 +65,39 @@ def test_thesis_settings_rows_keep_the_thesis_settings() -> None:
     assert d9.cfg.k == 8000.0 and d9.cfg.theta0[:4] == (1.6, 600.0, 600.0, 0.0)
 
 
-def test_twin_tuned_triangle_row_uses_the_identified_theta0_of_its_loop() -> None:
-    r = row(bench.TRI, "ARC + time harmonics 1,3,…,11, twin-tuned, identified θ̂(0)")
+def test_twin_tuned_triangle_row_uses_the_identified_theta0_and_phases_of_its_loop() -> None:
+    from piezo_hil.control.harmonic import harmonic_adapt_phases
+
+    r = row(bench.TRI, "ARC + time harmonics 1,3,…,19, twin-tuned, identified θ̂(0) and ψ_n")
     ctrl, fake = build(r)
     assert isinstance(ctrl, ARC) and not isinstance(ctrl, ARCFeedforward)
-    assert ctrl.basis.harmonics == (1, 3, 5, 7, 9, 11) and ctrl.basis.freq_hz == 50.0
+    hs = tuple(range(1, 20, 2))
+    assert ctrl.basis.harmonics == hs and ctrl.basis.freq_hz == 50.0
     cfg = ctrl.cfg
-    assert fake.ku_asked == [(10_000, 0.0, r.traj.span_um)]           # k_u of the row's own loop
+    assert set(fake.ku_asked) == {(10_000, 0.0, r.traj.span_um)}      # k_u of the row's own loop
     assert cfg.theta0[:3] == clamped(theta0_from(FIT, KU)[:3], cfg)
-    assert cfg.theta0[4:] == (0.0,) * 12 and cfg.theta4_at_rest
-    assert cfg.k == 6000.0 and cfg.gamma == (4.0, 4e5, 4e5, 5e5) + (1e5,) * 12
-    assert cfg.theta_min[4:] == (-500.0,) * 12 and cfg.theta_max[4:] == (500.0,) * 12
+    assert cfg.theta0[4:] == (0.0,) * 20 and cfg.theta4_at_rest
+    assert cfg.k == 3500.0 and cfg.gamma == (4.0, 4e5, 4e5, 2e6) + (1e5,) * 20
+    assert cfg.theta_min[4:] == (-500.0,) * 20 and cfg.theta_max[4:] == (500.0,) * 20
     assert (cfg.eps, cfg.d_max) == (1e10, 500.0)                        # §4.5.1's
+    # each pair adapts on its basis turned by the phase of the path from v to e at its frequency
+    assert ctrl.basis.adapt_phase_rad == harmonic_adapt_phases(50.0, hs, cfg, FIT, KU, 10_000)
+    # 950 Hz is above the loop's crossover: there the path's phase is well past -90°
+    assert abs(ctrl.basis.adapt_phase_rad[-1]) > math.pi / 2
+
+
+def test_twin_tuned_9um_row() -> None:
+    r = row(bench.D9, "ARC + time harmonics 1..5, twin-tuned, identified θ̂(0) and ψ_n")
+    ctrl, fake = build(r)
+    assert ctrl.basis.harmonics == (1, 2, 3, 4, 5) and ctrl.basis.freq_hz == 100.0
+    assert set(fake.ku_asked) == {(10_000, -2.0, 9.0)}
+    s = (2.4 / 9.0) ** 2
+    assert ctrl.cfg.k == 3500.0
+    for got, want in zip(ctrl.cfg.gamma, (8.0 * s, 8e5 * s, 8e5 * s, 2e6) + (3e5,) * 10):
+        assert math.isclose(got, want)
+    disp, _ = build(row(bench.D9, "ARC + displacement harmonics 1,2,3, twin-tuned"))
+    assert isinstance(disp.basis, DisplacementHarmonics) and disp.basis.harmonics == (1, 2, 3)
+    assert disp.cfg.k == 7000.0 and disp.cfg.theta4_at_rest and disp.cfg.theta0[:3] == (1.6, 600.0, 600.0)
 
 
 def test_dahl_rows_drive_the_model_at_g_d_and_say_so() -> None:
