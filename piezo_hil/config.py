@@ -37,6 +37,7 @@ CONTROLLER_TYPES = ("arc", "arc_dahl", "arc_harmonic_time", "arc_harmonic_disp",
 TRAJECTORY_KINDS = ("sine", "profile", "pseudo_triangle", "square", "file")
 PROFILES = ("a", "b", "c", "d", "e", "f")
 RERUN_MODES = ("off", "spawn", "connect", "save")
+SINK_HOSTS = ("process", "thread")
 IDENTIFY_METHODS = ("robust", "derivative")
 INF = math.inf
 
@@ -229,6 +230,9 @@ class RecordingConfig:
     rerun: str = _f("off", "live Rerun view", choices=RERUN_MODES)
     rerun_target: str = _f("", "gRPC URL for rerun = \"connect\" (empty: the viewer's default), "
                                "file path for rerun = \"save\"")
+    sinks_in: str = _f("process", "where the sinks run: \"process\" (a sink-host process fed through shared "
+                                  "memory; the loop's cost is the copy) or \"thread\" (threads of this "
+                                  "process, sharing its interpreter lock with the loop)", choices=SINK_HOSTS)
 
 
 @dataclass

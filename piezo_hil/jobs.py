@@ -290,8 +290,41 @@ def default_recorder_factory(name: str, config: Config, bridge: Any) -> Any:
     if bridge is not None and getattr(bridge, "info", None) is not None:
         as_dict = getattr(bridge.info, "as_dict", None)
         info = as_dict() if callable(as_dict) else None
-    return Publisher(sinks).begin_run(name, config=config_to_dict(config), bridge_info=info,
-                                      term_names=terms, theta_names=thetas, sample_rate_hz=rate)
+    publisher = Publisher(sinks, process=r.sinks_in == "process")
+    try:
+        rec = publisher.begin_run(name, config=config_to_dict(config), bridge_info=info,
+                                  term_names=terms, theta_names=thetas, sample_rate_hz=rate)
+    except BaseException:
+        publisher.close()
+        raise
+    return _OwnedRecorder(rec, publisher)
+
+
+class _OwnedRecorder:
+    """A run's recorder that also stops its publisher's sink host when the run closes. The hot
+    methods are the recorder's own bound methods (no extra call per sample)."""
+
+    def __init__(self, rec: Any, publisher: Any) -> None:
+        self._rec, self._publisher = rec, publisher
+        self._closed = False
+        self.sample, self.block, self.event = rec.sample, rec.block, rec.event
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._rec, name)
+
+    def close(self, *args: Any, **kwargs: Any) -> Any:
+        self._closed = True
+        try:
+            return self._rec.close(*args, **kwargs)
+        finally:
+            self._publisher.close()
+
+    def __enter__(self) -> _OwnedRecorder:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        if not self._closed:
+            self.close()
 
 
 # --- running ---------------------------------------------------------------------------------

@@ -9,6 +9,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import pytest
 
 from piezo_hil.config import load_config
 from piezo_hil.hal import open_bridge  # type: ignore[attr-defined]
@@ -36,10 +37,11 @@ class _Counting:
         return getattr(self._b, name)
 
 
-def test_open_loop_initialisation_records_every_streamed_sample(tmp_path: Path) -> None:
+@pytest.mark.parametrize("sinks_in", ["process", "thread"])
+def test_open_loop_initialisation_records_every_streamed_sample(tmp_path: Path, sinks_in: str) -> None:
     # a short initialisation at 20 kHz: 2 x 12 V at 60 V/s plus the holds, some 10k samples
     cfg = load_config(overrides={"init.rate_v_per_s": 60.0, "init.hold_s": 0.05, "rates.stream_hz": 20_000.0,
-                                 "recording.mcap_dir": str(tmp_path)})
+                                 "recording.mcap_dir": str(tmp_path), "recording.sinks_in": sinks_in})
     bridge = _Counting(open_bridge("twin://"))
     try:
         out = run_job(default_registry(), "init", config=cfg, bridge=bridge,
@@ -57,6 +59,20 @@ def test_open_loop_initialisation_records_every_streamed_sample(tmp_path: Path) 
     assert np.array_equal(run.u_v, streamed_u) and np.array_equal(run.y_um, streamed_y)
     assert np.all(np.diff(run.t_s) > 0)  # one continuous time axis at the stream rate
     assert np.allclose(np.diff(run.t_s), 1 / 20_000.0)
+
+
+def test_job_recorder_stops_its_sink_host_when_the_run_closes(tmp_path: Path) -> None:
+    cfg = load_config(overrides={"recording.mcap_dir": str(tmp_path)})   # sinks_in = "process" by default
+    rec = default_recorder_factory("init", cfg, None)
+    host = rec._publisher._host
+    assert host is not None and host.proc.poll() is None
+    for k in range(100):
+        rec.sample(k * 1e-4, 0.01 * k, 0.02 * k, 0.0, 0.0, 0.0)
+    summary = rec.close()
+    assert host.proc.poll() is not None and rec._publisher._host is None
+    assert summary.samples == 100 and summary.lost == 0
+    run = load_run(summary.path, strict=True)
+    assert run.n == 100 and np.allclose(run.y_um, 0.02 * np.arange(100))
 
 
 class _SlowSink:
