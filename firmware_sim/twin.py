@@ -30,7 +30,8 @@ from firmware_sim.physics.lti import ModalZoh, StateSpace, cascade, modal_zoh
 from firmware_sim.physics.mechanics import mechanics_system
 from firmware_sim.physics.preisach import Preisach
 from firmware_sim.physics.relaxation import relaxation_system
-from firmware_sim.physics.sensor import NOISE_MASK, NOISE_SHIFT, Adc, noise_block, noise_chunk
+from firmware_sim.physics.sensor import (NOISE_CHUNK, NOISE_MASK, NOISE_PIECE, NOISE_PIECE_MASK, NOISE_SHIFT, Adc,
+                                         noise_block, noise_chunk, noise_rng)
 
 __all__ = ["Calibration", "Twin", "TwinBlock", "load_twin_params", "TwinParams", "TwinParamError"]
 
@@ -145,6 +146,8 @@ class Twin:
         self._t_base_s = 0.0
         self._chunk_index = -1
         self._chunk: list[float] = []
+        self._ahead: tuple[int, np.random.Generator, list[float]] | None = None  # next chunk, drawn in pieces
+        self._retired: list[float] = []  # the previous chunk, being freed in pieces
         self._noise_cache: dict[int, np.ndarray] = {}
         self.last_u_v = self.dac.volts(self.dac.code(0.0))
 
@@ -304,12 +307,33 @@ class Twin:
         self._k = k + 1
         ci = k >> NOISE_SHIFT
         if ci != self._chunk_index:
+            self._switch_noise_chunk(ci)
+        elif not k & NOISE_PIECE_MASK:
+            self._draw_ahead()
+        return self.adc.convert((m + self._chunk[k & NOISE_MASK]) * self._inv_um_per_v)
+
+    def _switch_noise_chunk(self, ci: int) -> None:
+        """Make chunk ``ci`` the current noise chunk: the one drawn ahead if it is complete."""
+        ahead = self._ahead
+        if ahead is not None and ahead[0] == ci and len(ahead[2]) == NOISE_CHUNK:
+            self._retired = self._chunk  # freed piece by piece in _draw_ahead, not all at once here
+            self._chunk = ahead[2]
+        else:
             arr = self._noise_cache.get(ci)
             if arr is None:
                 arr = noise_chunk(self.seed, ci, self._noise_sigma_um)
             self._chunk = arr.tolist()
-            self._chunk_index = ci
-        return self.adc.convert((m + self._chunk[k & NOISE_MASK]) * self._inv_um_per_v)
+        self._chunk_index = ci
+        self._ahead = (ci + 1, noise_rng(self.seed, ci + 1), [])
+        self._draw_ahead()  # the first piece: this sample is the chunk's first, so the loop skips it
+
+    def _draw_ahead(self) -> None:
+        """One piece of the next chunk (see ``NOISE_PIECE``)."""
+        if self._retired:
+            del self._retired[-NOISE_PIECE:]
+        ahead = self._ahead
+        if ahead is not None and len(ahead[2]) < NOISE_CHUNK:
+            ahead[2].extend((ahead[1].standard_normal(NOISE_PIECE) * self._noise_sigma_um).tolist())
 
     # --- a block of samples --------------------------------------------------------------
     def run_block(self, dac_codes: np.ndarray | list[int]) -> TwinBlock:

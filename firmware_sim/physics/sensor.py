@@ -19,12 +19,22 @@ from firmware_sim.params import AdcParams
 NOISE_SHIFT = 16
 NOISE_CHUNK = 1 << NOISE_SHIFT
 NOISE_MASK = NOISE_CHUNK - 1
+# Sample-by-sample stepping draws the next chunk ahead in pieces of this many samples, one
+# piece every NOISE_PIECE samples, so no single sample pays for a whole chunk (a few ms). The
+# pieces concatenate to exactly noise_chunk(): the generator's stream does not depend on the
+# batch sizes it is drawn in.
+NOISE_PIECE = 256
+NOISE_PIECE_MASK = NOISE_PIECE - 1
+
+
+def noise_rng(seed: int, index: int) -> np.random.Generator:
+    """The generator of chunk ``index`` (seed sequence (seed, index))."""
+    return np.random.default_rng([seed, index])
 
 
 def noise_chunk(seed: int, index: int, sigma: float) -> np.ndarray:
     """Gaussian noise (same unit as sigma) for samples index·NOISE_CHUNK ... +NOISE_CHUNK-1."""
-    rng = np.random.default_rng([seed, index])
-    return rng.standard_normal(NOISE_CHUNK) * sigma
+    return noise_rng(seed, index).standard_normal(NOISE_CHUNK) * sigma
 
 
 def noise_block(seed: int, start: int, count: int, sigma: float,

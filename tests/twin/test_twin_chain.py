@@ -124,3 +124,26 @@ def test_a_second_stage_file_with_other_part_counts_runs() -> None:
     assert np.count_nonzero(sa != sb) <= 5 and np.abs(sa - sb).max() <= 1
     held = b.run_block(np.full(200_000, b.dac_code(3.0)))  # 10 s: 10 time constants of the slowest
     assert held.true_um[-1] == pytest.approx(b.static_output_um(), abs=1e-4)
+
+
+def test_noise_drawn_ahead_in_pieces_matches_blocks_across_chunk_boundaries() -> None:
+    """Stepping draws each next noise chunk ahead in pieces (no multi-ms stall at a boundary);
+    the samples must still be exactly those of the block path, also when the two are mixed and a
+    chunk is reached before it was drawn ahead in full."""
+    from firmware_sim.physics.sensor import NOISE_CHUNK
+    n = 2 * NOISE_CHUNK + 5_000
+    a = Twin(P, 50_000, seed=3)
+    b = Twin(P, 50_000, seed=3)
+    codes = np.full(n, a.dac_code(2.0))
+    stepped = np.array([a.step(int(c))[0] for c in codes])         # full draw-ahead at both boundaries
+    cut1, cut2 = NOISE_CHUNK // 2, NOISE_CHUNK + 1_000
+    mixed = np.concatenate([b.run_block(codes[:cut1]).adc_codes,
+                            [b.step(int(c))[0] for c in codes[cut1:cut2]],   # boundary 1: partly drawn
+                            b.run_block(codes[cut2:]).adc_codes])
+    block = Twin(P, 50_000, seed=3).run_block(codes).adc_codes
+    around = np.r_[NOISE_CHUNK - 300: NOISE_CHUNK + 300, 2 * NOISE_CHUNK - 300: 2 * NOISE_CHUNK + 300]
+    for got in (stepped, mixed):
+        diff = np.abs(got - block)
+        assert diff.max() <= 1 and np.count_nonzero(diff) <= 10
+        assert np.array_equal(got[around], block[around])
+    assert np.std(np.diff(block[around])) > 2.0      # the noise is visible in codes, so a wrong draw would show
