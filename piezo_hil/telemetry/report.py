@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -25,6 +24,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from piezo_hil.errors import DataError  # noqa: E402
+from piezo_hil.metrics import TrackingMetrics, tracking_metrics  # noqa: E402
 from piezo_hil.telemetry.replay import RunData, load_run  # noqa: E402
 
 _STYLE = {
@@ -44,34 +44,18 @@ _STYLE = {
 _MAX_POINTS = 20_000  # plotted per line; longer series are drawn as a min/max envelope
 
 
-@dataclass(frozen=True)
-class Metrics:
-    """Tracking indices of §3.4.3, in nm. ``e_f_nm`` is None without a known period."""
-
-    l2_nm: float
-    e_m_nm: float
-    e_f_nm: float | None
-    period_s: float | None
-    samples: int
-
-
-def _metrics(t_s: np.ndarray, e_um: np.ndarray, period_s: float | None) -> Metrics:
-    """L2[e] = sqrt(1/T_f ∫ e² dt), e_M = max|e|, e_F = max|e| over [T_f − 2T, T_f] (eqs. I1–I3).
-
-    Private stand-in until ``piezo_hil.metrics`` (branch ``control``) is merged; then use it.
-    """
-    ok = np.isfinite(e_um) & np.isfinite(t_s)
-    t, e = t_s[ok], e_um[ok]
-    if t.size < 2:
-        raise DataError(f"need at least 2 samples with a reference to compute metrics, have {t.size}")
-    tf = t[-1] - t[0]
-    l2 = math.sqrt(float(np.trapezoid(e * e, t)) / tf) if tf > 0 else float(np.sqrt(np.mean(e * e)))
-    e_m = float(np.max(np.abs(e)))
-    e_f = None
-    if period_s is not None and period_s > 0:
-        last = t >= t[-1] - 2.0 * period_s
-        e_f = float(np.max(np.abs(e[last])))
-    return Metrics(l2 * 1e3, e_m * 1e3, None if e_f is None else e_f * 1e3, period_s, int(t.size))
+def _run_metrics(t_s: np.ndarray, y_um: np.ndarray, yd_um: np.ndarray,
+                 period_s: float | None) -> tuple[TrackingMetrics | None, float | None]:
+    """§3.4.3's indices (``piezo_hil.metrics``) over the samples that have a reference, and the
+    period e_F used; (None, None) without two such samples. Without a period, or in a run
+    shorter than two, e_F is over the last 10 % of the run."""
+    ok = np.isfinite(yd_um) & np.isfinite(y_um) & np.isfinite(t_s)
+    if np.count_nonzero(ok) < 2:
+        return None, None
+    t, y, yd = t_s[ok], y_um[ok], yd_um[ok]
+    if period_s is not None and 2.0 * period_s > float(t[-1] - t[0]):
+        period_s = None
+    return tracking_metrics(t, y, yd, period_s), period_s
 
 
 def find_period_s(config: Mapping[str, Any] | None) -> float | None:
@@ -115,7 +99,7 @@ def _plot(ax: Any, t: np.ndarray, v: np.ndarray, **kw: Any) -> None:
 
 def render_report(
     run_or_path: RunData | str | Path, out_dir: str | Path, *, period_s: float | None = None
-) -> tuple[Path, list[Path], Metrics | None]:
+) -> tuple[Path, list[Path], TrackingMetrics | None]:
     """Write the figures and ``summary.md`` into ``out_dir``; returns (summary, figures, metrics)."""
     run = run_or_path if isinstance(run_or_path, RunData) else load_run(run_or_path)
     out = Path(out_dir)
@@ -182,9 +166,9 @@ def render_report(
         fig.tight_layout()
         figs.append(_save(fig, out / "loop.png"))
 
-    metrics = _metrics(t, e, period) if has_ref and np.isfinite(e).sum() >= 2 else None
+    metrics, used_period = _run_metrics(t, y, yd, period) if has_ref else (None, None)
     summary = out / "summary.md"
-    summary.write_text(_markdown(run, metrics, figs, out))
+    summary.write_text(_markdown(run, metrics, used_period, figs, out))
     return summary, figs, metrics
 
 
@@ -194,7 +178,7 @@ def _save(fig: Any, path: Path) -> Path:
     return path
 
 
-def _markdown(run: RunData, m: Metrics | None, figs: list[Path], out: Path) -> str:
+def _markdown(run: RunData, m: TrackingMetrics | None, period_s: float | None, figs: list[Path], out: Path) -> str:
     r = run.run
     s = run.summary
     lines = [f"# Run `{run.name}`", ""]
@@ -218,14 +202,15 @@ def _markdown(run: RunData, m: Metrics | None, figs: list[Path], out: Path) -> s
     if m is None:
         lines.append("No reference y_d in this run: no tracking metrics.")
     else:
-        ef = "n/a (no period known; give --period-s)" if m.e_f_nm is None else f"{m.e_f_nm:.4g}"
+        window = (f"the last two periods (T = {period_s:g} s)" if period_s is not None else
+                  "the last 10 % of the run (no period of two or more known; give --period-s)")
         lines += [
-            "| L2[e] (nm) | e_M (nm) | e_F (nm) |",
-            "|---|---|---|",
-            f"| {m.l2_nm:.4g} | {m.e_m_nm:.4g} | {ef} |",
+            "| L2[e] (nm) | e_M (nm) | e_F (nm) | max error (% of range) | MSE (µm²) |",
+            "|---|---|---|---|---|",
+            f"| {m.L2_nm:.4g} | {m.e_M_nm:.4g} | {m.e_F_nm:.4g} | {m.max_error_pct:.3g} | {m.mse_um2:.3g} |",
             "",
-            f"e_F over the last two periods (T = {m.period_s} s). Computed by "
-            "`piezo_hil.telemetry.report._metrics`, a stand-in for `piezo_hil.metrics`.",
+            f"On the measured position, e = y - y_d (§3.4.3, `piezo_hil.metrics`); e_F over {window}; "
+            f"the range is the span of y_d, {m.range_um:.4g} µm.",
         ]
     if run.model:
         lines += ["", "## Identified model", "", "```json", json.dumps(run.model, indent=1), "```"]
@@ -249,7 +234,7 @@ def main(argv: list[str] | None = None) -> int:
     summary, figs, m = render_report(a.mcap, a.out, period_s=a.period_s)
     print(f"wrote {summary} and {len(figs)} figures")
     if m is not None:
-        print(f"L2[e] = {m.l2_nm:.4g} nm, e_M = {m.e_m_nm:.4g} nm, e_F = {m.e_f_nm if m.e_f_nm is None else round(m.e_f_nm, 4)} nm")
+        print(f"L2[e] = {m.L2_nm:.4g} nm, e_M = {m.e_M_nm:.4g} nm, e_F = {m.e_F_nm:.4g} nm")
     return 0
 
 

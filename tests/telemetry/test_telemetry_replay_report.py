@@ -19,7 +19,7 @@ from piezo_hil.errors import DataError  # noqa: E402
 from piezo_hil.telemetry.mcap_sink import McapSink  # noqa: E402
 from piezo_hil.telemetry.publisher import Publisher  # noqa: E402
 from piezo_hil.telemetry.replay import load_run, replay_to_rerun  # noqa: E402
-from piezo_hil.telemetry.report import _metrics, find_period_s, render_report  # noqa: E402
+from piezo_hil.telemetry.report import _run_metrics, find_period_s, render_report  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[2]
 FS, F, T = 50_000.0, 100.0, 0.2  # 100 Hz reference, 20 periods
@@ -51,14 +51,17 @@ def test_metrics_match_the_analytic_values(tmp_path: Path) -> None:
     run = load_run(path)
     period = find_period_s(run.config)
     assert period == pytest.approx(0.01)
-    m = _metrics(run.t_s, run.e_um, period)
+    m, used = _run_metrics(run.t_s, run.y_um, run.yd_um, period)
+    assert m is not None and used == period
     tf = d["t"][-1]
     l2 = np.sqrt((0.1**2 * 0.05 + 0.01**2 * (tf - 0.05)) / tf) * 1e3
-    assert m.l2_nm == pytest.approx(l2, rel=2e-3)
-    assert m.e_m_nm == pytest.approx(100.0)
-    assert m.e_f_nm == pytest.approx(10.0)  # the 100 nm start is outside the last two periods
-    with pytest.raises(DataError, match="at least 2 samples"):
-        _metrics(np.zeros(1), np.zeros(1), None)
+    assert m.L2_nm == pytest.approx(l2, rel=2e-3)
+    assert m.e_M_nm == pytest.approx(100.0)
+    assert m.e_F_nm == pytest.approx(10.0)  # the 100 nm start is outside the last two periods
+    # without a reference there are no metrics; a period longer than half the run falls back
+    assert _run_metrics(run.t_s, run.y_um, np.full(run.n, np.nan), period) == (None, None)
+    m_long, used_long = _run_metrics(run.t_s, run.y_um, run.yd_um, 10.0 * tf)
+    assert used_long is None and m_long is not None and m_long.e_F_nm == pytest.approx(10.0)
 
 
 def test_report_renders_figures_and_summary_from_the_cli(tmp_path: Path) -> None:
