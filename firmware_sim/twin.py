@@ -95,6 +95,16 @@ class Calibration:
         return self.adc_v_min * self.sensor_um_per_v
 
 
+@dataclass
+class _AheadChunk:
+    """The next noise chunk of the step path, drawn into ``buf`` ``NOISE_PIECE`` samples at a time."""
+
+    index: int
+    rng: np.random.Generator
+    buf: np.ndarray  # float64, NOISE_CHUNK long (its first ``filled`` samples are drawn)
+    filled: int
+
+
 def plant_linear_system(p: TwinParams) -> StateSpace:
     """Inputs (relaxing r, instantaneous d) in µm; outputs (true y, sensed s) in µm."""
     tau_s = 1.0 / (2.0 * math.pi * p.sensor.bandwidth_hz)
@@ -145,11 +155,25 @@ class Twin:
         self._k_base = 0  # sample count and time at the last rate change
         self._t_base_s = 0.0
         self._chunk_index = -1
-        self._chunk: list[float] = []
-        self._ahead: tuple[int, np.random.Generator, list[float]] | None = None  # next chunk, drawn in pieces
-        self._retired: list[float] = []  # the previous chunk, being freed in pieces
+        # the step path reads the current chunk through a memoryview (a Python float per index,
+        # no per-sample objects to build or free); _chunk_arr is the array behind it
+        self._chunk: memoryview = memoryview(np.zeros(0))
+        self._chunk_arr: np.ndarray | None = None
+        self._chunk_owned = False  # _chunk_arr is ours (drawn ahead), not an entry of _noise_cache
+        self._ahead: _AheadChunk | None = None  # the next chunk, drawn in pieces
         self._noise_cache: dict[int, np.ndarray] = {}
         self.last_u_v = self.dac.volts(self.dac.code(0.0))
+
+    def __getstate__(self) -> dict[str, object]:
+        # a memoryview cannot be pickled or copied: it is rebuilt from the array behind it
+        state = dict(self.__dict__)
+        del state["_chunk"]
+        return state
+
+    def __setstate__(self, state: dict[str, object]) -> None:
+        self.__dict__.update(state)
+        arr = self._chunk_arr
+        self._chunk = memoryview(arr if arr is not None else np.zeros(0))
 
     # --- helpers -----------------------------------------------------------------------
     def _set_discretisation(self) -> None:
@@ -313,27 +337,40 @@ class Twin:
         return self.adc.convert((m + self._chunk[k & NOISE_MASK]) * self._inv_um_per_v)
 
     def _switch_noise_chunk(self, ci: int) -> None:
-        """Make chunk ``ci`` the current noise chunk: the one drawn ahead if it is complete."""
+        """Make chunk ``ci`` the current noise chunk: the one drawn ahead if it is complete.
+
+        Nothing here costs more than a few µs: no chunk is converted or freed element by element,
+        and the two buffers of the step path are swapped, not allocated (a fresh 512 kB buffer
+        costs page faults on first touch). Only a chunk neither drawn ahead nor in the block
+        path's cache is drawn whole here (the first step of a twin, or after a jump).
+        """
         ahead = self._ahead
-        if ahead is not None and ahead[0] == ci and len(ahead[2]) == NOISE_CHUNK:
-            self._retired = self._chunk  # freed piece by piece in _draw_ahead, not all at once here
-            self._chunk = ahead[2]
+        old = self._chunk_arr if self._chunk_owned else None
+        if ahead is not None and ahead.index == ci and ahead.filled == NOISE_CHUNK:
+            arr, owned = ahead.buf, True
+            spare = old
         else:
-            arr = self._noise_cache.get(ci)
-            if arr is None:
-                arr = noise_chunk(self.seed, ci, self._noise_sigma_um)
-            self._chunk = arr.tolist()
+            cached = self._noise_cache.get(ci)
+            arr, owned = (cached, False) if cached is not None else (
+                noise_chunk(self.seed, ci, self._noise_sigma_um), False)
+            spare = ahead.buf if ahead is not None else old
+        self._chunk_arr, self._chunk_owned = arr, owned
+        self._chunk = memoryview(arr)
         self._chunk_index = ci
-        self._ahead = (ci + 1, noise_rng(self.seed, ci + 1), [])
+        if spare is None:
+            spare = np.empty(NOISE_CHUNK)  # once per twin: from then on the two buffers swap
+        self._ahead = _AheadChunk(ci + 1, noise_rng(self.seed, ci + 1), spare, 0)
         self._draw_ahead()  # the first piece: this sample is the chunk's first, so the loop skips it
 
     def _draw_ahead(self) -> None:
-        """One piece of the next chunk (see ``NOISE_PIECE``)."""
-        if self._retired:
-            del self._retired[-NOISE_PIECE:]
+        """One piece of the next chunk (see ``NOISE_PIECE``), into its buffer in place."""
         ahead = self._ahead
-        if ahead is not None and len(ahead[2]) < NOISE_CHUNK:
-            ahead[2].extend((ahead[1].standard_normal(NOISE_PIECE) * self._noise_sigma_um).tolist())
+        if ahead is None or ahead.filled >= NOISE_CHUNK:
+            return
+        piece = ahead.buf[ahead.filled:ahead.filled + NOISE_PIECE]
+        ahead.rng.standard_normal(out=piece)
+        piece *= self._noise_sigma_um  # the same product, element by element, as noise_chunk
+        ahead.filled += NOISE_PIECE
 
     # --- a block of samples --------------------------------------------------------------
     def run_block(self, dac_codes: np.ndarray | list[int]) -> TwinBlock:

@@ -147,3 +147,27 @@ def test_noise_drawn_ahead_in_pieces_matches_blocks_across_chunk_boundaries() ->
         assert diff.max() <= 1 and np.count_nonzero(diff) <= 10
         assert np.array_equal(got[around], block[around])
     assert np.std(np.diff(block[around])) > 2.0      # the noise is visible in codes, so a wrong draw would show
+
+
+def test_noise_buffers_reused_across_many_chunks_and_copies_continue_identically() -> None:
+    """The step path swaps two chunk buffers instead of allocating one per chunk; from the third
+    chunk on a buffer is drawn into again, and every chunk must still be exactly the block path's.
+    A deep copy taken mid-chunk (the memoryview is rebuilt) continues with the same samples."""
+    import copy
+
+    from firmware_sim.physics.sensor import NOISE_CHUNK
+    n = 4 * NOISE_CHUNK + 2_000
+    a = Twin(P, 50_000, seed=5)
+    codes = np.full(n, a.dac_code(2.0))
+    cut = 3 * NOISE_CHUNK + 700
+    first = [a.step(int(c))[0] for c in codes[:cut]]
+    b = copy.deepcopy(a)
+    rest_a = [a.step(int(c))[0] for c in codes[cut:]]
+    rest_b = [b.step(int(c))[0] for c in codes[cut:]]
+    assert rest_a == rest_b
+    stepped = np.array(first + rest_a)
+    block = Twin(P, 50_000, seed=5).run_block(codes).adc_codes
+    edges = np.concatenate([np.r_[k * NOISE_CHUNK - 200: k * NOISE_CHUNK + 200] for k in (1, 2, 3, 4)])
+    diff = np.abs(stepped - block)
+    assert diff.max() <= 1 and np.count_nonzero(diff) <= 20
+    assert np.array_equal(stepped[edges], block[edges])
