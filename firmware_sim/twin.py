@@ -162,6 +162,9 @@ class Twin:
         self._chunk_owned = False  # _chunk_arr is ours (drawn ahead), not an entry of _noise_cache
         self._ahead: _AheadChunk | None = None  # the next chunk, drawn in pieces
         self._noise_cache: dict[int, np.ndarray] = {}
+        # the first chunk is drawn now, not in the first step: a real-time servo's first sample
+        # would otherwise wait 1-2 ms for it (and the generator's first use), a late first tick
+        self._switch_noise_chunk(0)
         self.last_u_v = self.dac.volts(self.dac.code(0.0))
 
     def __getstate__(self) -> dict[str, object]:
