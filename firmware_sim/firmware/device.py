@@ -37,10 +37,12 @@ class FramedDevice:
         self.decoder = FrameDecoder()
         self._tx_seq = 0           # device counter for unsolicited frames
         self._seen_bad = 0
+        self._now_s = time.monotonic()  # the now_s of the latest call: poll_interval_s counts from it
 
     # ---------------------------------------------------------------- ByteDevice
     def receive(self, data: bytes, now_s: float) -> bytes:
         core = self.core
+        self._now_s = now_s
         if len(data) == _SERVO_OUT_WIRE and self.decoder.idle:
             so = _dec_servo_out(data)
             if so is not None:
@@ -95,15 +97,24 @@ class FramedDevice:
         return out
 
     def poll(self, now_s: float) -> bytes:
+        self._now_s = now_s
         self.core.advance(now_s)
         out: list[bytes] = []
         self._drain(out)
         return b"".join(out)
 
     def poll_interval_s(self) -> float:
-        return self.core.poll_interval_s(time.monotonic())
+        """Time until the next poll is due, from the ``now_s`` of the latest call.
+
+        Every server adds this to the ``now_s`` it passed in, so it must count from that time, not
+        from the clock read after the call: that scheduled the next poll early by the call's own
+        duration (0.1 ms for a servo tick, ms for CONFIGURE), an empty poll whose lateness was
+        measured against the wrong time (the emulator's tick-lateness log overstated its stalls).
+        """
+        return self.core.poll_interval_s(self._now_s)
 
     def link_lost(self, now_s: float) -> None:
+        self._now_s = now_s
         self.core.link_lost(now_s)
         self.core.outbox.clear()     # nobody to tell
         self.decoder.reset()
