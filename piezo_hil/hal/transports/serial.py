@@ -19,10 +19,12 @@ or a socket is read with one system call that takes whatever has arrived.
 from __future__ import annotations
 
 import errno
+import functools
 import os
 import select
 import socket
 import time
+from collections.abc import Callable
 from urllib.parse import parse_qsl, urlsplit
 
 import serial  # pyserial
@@ -164,6 +166,34 @@ def _open_socket(url: str, write_timeout_s: float) -> SocketTransport:
     return SocketTransport(url, port, sock, write_timeout_s)
 
 
+def _wait_writable(fd: int | socket.socket, timeout_s: float) -> None:
+    select.select([], [fd], [], timeout_s)
+
+
+def _write_all(send: Callable[[memoryview], int], wait: Callable[[float], object], data: bytes, timeout_s: float,
+               lost: Callable[[str, str], Exception], who: str) -> None:
+    """Write all of ``data`` with the non-blocking ``send``: one call in the usual case (a frame
+    fits the tty or socket buffer), else ``wait(left)`` for room, for at most ``timeout_s``."""
+    view = memoryview(data)
+    deadline = 0.0
+    while True:
+        try:
+            n = send(view)
+        except BlockingIOError:
+            n = 0
+        except OSError as exc:
+            raise lost("write", describe_os_error(exc)) from exc
+        view = view[n:]
+        if not view:
+            return
+        if not deadline:
+            deadline = time.monotonic() + timeout_s
+        left = deadline - time.monotonic()
+        if left <= 0:
+            raise BridgeTimeoutError(f"{who} took no data for {timeout_s:g} s ({len(view)} of {len(data)} bytes unsent)")
+        wait(left)
+
+
 class SerialTransport(TransportBase):
     """A native port (a tty or a pty) read and written through its file descriptor."""
 
@@ -175,36 +205,14 @@ class SerialTransport(TransportBase):
         self._port = port
         self._fd: int = port.fileno()
         self._write_timeout_s = write_timeout_s
+        self._send = functools.partial(os.write, self._fd)
+        self._wait_writable = functools.partial(_wait_writable, self._fd)
+        self._who = f"serial link {url}: the device"   # names the link in a write timeout
         self._poll = select.poll()
         self._poll.register(self._fd, select.POLLIN | select.POLLPRI)
 
     def _write(self, data: bytes) -> None:
-        try:
-            n = os.write(self._fd, data)   # a frame fits the tty buffer: one call, the usual case
-        except BlockingIOError:
-            n = 0
-        except OSError as exc:
-            raise self._lost("write", describe_os_error(exc)) from exc
-        if n == len(data):
-            return
-        view = memoryview(data)[n:]
-        deadline = time.monotonic() + self._write_timeout_s
-        while view:
-            try:
-                n = os.write(self._fd, view)
-            except BlockingIOError:
-                n = 0
-            except OSError as exc:
-                raise self._lost("write", describe_os_error(exc)) from exc
-            view = view[n:]
-            if view:
-                left = deadline - time.monotonic()
-                if left <= 0:
-                    raise BridgeTimeoutError(
-                        f"serial link {self.url}: the device took no data for {self._write_timeout_s:g} s "
-                        f"({len(view)} of {len(data)} bytes unsent)"
-                    )
-                select.select([], [self._fd], [], left)
+        _write_all(self._send, self._wait_writable, data, self._write_timeout_s, self._lost, self._who)
 
     def _read(self, timeout_s: float) -> bytes:
         if self.spin_s > 0.0 and timeout_s > 0.0:
@@ -264,35 +272,13 @@ class SocketTransport(TransportBase):
         # before every call, and we poll ourselves (reads) or only when the buffer is full (writes)
         sock.setblocking(False)
         self._write_timeout_s = write_timeout_s
+        self._wait_writable = functools.partial(_wait_writable, sock)
+        self._who = f"socket link {url}: the server"
         self._poll = select.poll()
         self._poll.register(sock.fileno(), select.POLLIN | select.POLLPRI)
 
     def _write(self, data: bytes) -> None:
-        sock = self._sock
-        try:
-            n = sock.send(data)            # a frame fits the socket buffer: one call, the usual case
-        except BlockingIOError:
-            n = 0
-        except OSError as exc:
-            raise self._lost("write", describe_os_error(exc)) from exc
-        if n == len(data):
-            return
-        view = memoryview(data)[n:]
-        deadline = time.monotonic() + self._write_timeout_s
-        while view:
-            left = deadline - time.monotonic()
-            if left <= 0:
-                raise BridgeTimeoutError(
-                    f"socket link {self.url}: the server took no data for {self._write_timeout_s:g} s "
-                    f"({len(view)} of {len(data)} bytes unsent)"
-                )
-            select.select([], [sock], [], left)
-            try:
-                view = view[sock.send(view):]
-            except BlockingIOError:
-                pass
-            except OSError as exc:
-                raise self._lost("write", describe_os_error(exc)) from exc
+        _write_all(self._sock.send, self._wait_writable, data, self._write_timeout_s, self._lost, self._who)
 
     def _read(self, timeout_s: float) -> bytes:
         if self.spin_s > 0.0 and timeout_s > 0.0:
