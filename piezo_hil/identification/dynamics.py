@@ -26,6 +26,7 @@ from piezo_hil.control.arc import ARCConfig
 from piezo_hil.control.pid import Notch
 from piezo_hil.errors import ConfigError, DataError
 from piezo_hil.hal import Bridge, BridgeConfig
+from piezo_hil.models.dahl import numpy_json_default
 
 CONFIG_FORMAT = "piezo-hil.controller-config"
 CONFIG_VERSION = 1
@@ -333,16 +334,8 @@ def save_controller_config(path: str | Path, cfg: ARCConfig, identification: dic
            "units": {"y": "um", "u": "V", "t": "s"},
            "arc": {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(cfg).items()},
            "identification": identification or {}}
-    p.write_text(json.dumps(doc, indent=2, default=_jsonable) + "\n", encoding="utf-8")
+    p.write_text(json.dumps(doc, indent=2, default=numpy_json_default) + "\n", encoding="utf-8")
     return p
-
-
-def _jsonable(o: Any) -> Any:
-    if isinstance(o, np.generic):
-        return o.item()
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    raise TypeError(f"cannot store {type(o).__name__} in a controller config")
 
 
 def load_controller_config(path: str | Path) -> tuple[ARCConfig, dict[str, Any]]:

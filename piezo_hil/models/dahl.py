@@ -419,16 +419,17 @@ def save_model(path: str | Path, params: DahlParams, meta: dict[str, Any] | None
     doc = {"format": MODEL_FORMAT, "version": MODEL_VERSION,
            "units": {"u": "V", "y": "um", "k": "um/V", "sigma": "1/um", "h_i": "V/um^i"},
            "params": params.to_dict(), "meta": meta or {}}
-    p.write_text(json.dumps(doc, indent=2, sort_keys=False, default=_json_default) + "\n", encoding="utf-8")
+    p.write_text(json.dumps(doc, indent=2, sort_keys=False, default=numpy_json_default) + "\n", encoding="utf-8")
     return p
 
 
-def _json_default(o: Any) -> Any:
+def numpy_json_default(o: Any) -> Any:
+    """``json.dumps(default=...)`` for the numpy values our files hold (scalars and arrays)."""
     if isinstance(o, np.generic):
         return o.item()
     if isinstance(o, np.ndarray):
         return o.tolist()
-    raise TypeError(f"cannot store {type(o).__name__} in a model file")
+    raise TypeError(f"cannot store {type(o).__name__} in a JSON file")
 
 
 def load_model(path: str | Path) -> ModelFile:

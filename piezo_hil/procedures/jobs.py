@@ -281,15 +281,20 @@ def identification(ctx: JobContext) -> Any:
 
 
 # --- validate, feedforward ----------------------------------------------------------------------
+def _pseudo_static_step(ctx: JobContext) -> tuple[Any, DahlParams, Config, int]:
+    """What validate and feedforward start from: the bridge (disarmed), the identified model,
+    the config and their rate."""
+    b = _need_bridge(ctx)
+    params = model_params(ctx)
+    if b.phase == "armed":
+        b.disarm()
+    return b, params, ctx.config, pseudo_static_rate_hz(ctx.config)
+
+
 def validate_job(ctx: JobContext) -> dict[str, Any]:
     """The §2.5 experiments with the identified model; each initialises unless it tests not doing so."""
     from .validation import ValidationConfig, validate
-    b = _need_bridge(ctx)
-    params = model_params(ctx)
-    cfg = ctx.config
-    rate = pseudo_static_rate_hz(cfg)
-    if b.phase == "armed":
-        b.disarm()
+    b, params, cfg, rate = _pseudo_static_step(ctx)
     vc = ValidationConfig(rate_v_per_s=cfg.identify.rate_v_per_s, bottom_v=cfg.identify.loop_bottom_v,
                           top_v=cfg.identify.loop_top_v, init=init_config(cfg, rate))
     names = tuple(ctx.args["experiments"]) if ctx.args.get("experiments") else None
@@ -305,12 +310,7 @@ def validate_job(ctx: JobContext) -> dict[str, Any]:
 def feedforward_job(ctx: JobContext) -> dict[str, Any]:
     """Open-loop triangles through the inverse model (§2.6), from the initialised state."""
     from .feedforward import FeedforwardConfig, feedforward
-    b = _need_bridge(ctx)
-    params = model_params(ctx)
-    cfg = ctx.config
-    rate = pseudo_static_rate_hz(cfg)
-    if b.phase == "armed":
-        b.disarm()
+    b, params, cfg, rate = _pseudo_static_step(ctx)
     f = cfg.feedforward
     fc = FeedforwardConfig(span_um=f.span_um, speeds_um_s=tuple(f.speeds_um_s), ramps=f.ramps,
                            init=init_config(cfg, rate))
