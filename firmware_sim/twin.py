@@ -353,9 +353,10 @@ class Twin:
             arr, owned = ahead.buf, True
             spare = old
         else:
-            cached = self._noise_cache.get(ci)
-            arr, owned = (cached, False) if cached is not None else (
-                noise_chunk(self.seed, ci, self._noise_sigma_um), False)
+            arr = self._noise_cache.get(ci)
+            if arr is None:
+                arr = noise_chunk(self.seed, ci, self._noise_sigma_um)
+            owned = False
             spare = ahead.buf if ahead is not None else old
         self._chunk_arr, self._chunk_owned = arr, owned
         self._chunk = memoryview(arr)
