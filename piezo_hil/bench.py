@@ -582,15 +582,20 @@ class BenchRun:
     context: BenchContext | None = None     # what was identified (its bridges are closed)
 
 
+def select_rows(rows: Sequence[Row], words: Sequence[str]) -> list[Row]:
+    """The rows whose "case | controller" contains one of ``words`` (case-insensitive); all if none."""
+    if not words:
+        return list(rows)
+    return [r for r in rows if any(w.lower() in f"{r.case} | {r.controller}".lower() for w in words)]
+
+
 def run_bench(opts: BenchOptions = BenchOptions(), rows: list[Row] | None = None,
               progress: Callable[[str, int, int], None] | None = None,
               should_stop: Callable[[], bool] | None = None) -> BenchRun:
     """Run the rows (all by default, filtered by ``opts.rows``); a row that fails is reported, the
     others still run. ``progress(name, i, n)`` before each row; ``should_stop()`` ends early."""
     t_start = time.perf_counter()
-    rows = all_rows() if rows is None else rows
-    if opts.rows:
-        rows = [r for r in rows if any(s.lower() in f"{r.case} | {r.controller}".lower() for s in opts.rows)]
+    rows = select_rows(all_rows() if rows is None else rows, opts.rows)
     if progress:
         progress("identifying the model", 0, len(rows) + 1)
     ctx = BenchContext(opts, identify_model(opts))

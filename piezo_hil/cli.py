@@ -195,7 +195,9 @@ def build_parser() -> argparse.ArgumentParser:
                                  "decreasing-amplitude, minor-loops, unmatched (default: all)")
         if name == "bench":
             sp.add_argument("--rows", metavar="WORD,...", help="only the rows whose case or controller contains "
-                                                             "one of these words (e.g. 'Table 3.1,PID')")
+                                                             "one of these words (e.g. 'Table 3.1,PID'); separate "
+                                                             "them with ';' when a word has a comma "
+                                                             "(e.g. 'harmonics 1,3,5;PID')")
             sp.add_argument("--out", metavar="FILE.md", help="also write the table as markdown to FILE.md")
     r = sub.add_parser("report", parents=[common], formatter_class=_formatter, epilog=_exit_codes_epilog(),
                        help="tables and figures (L2[e], e_M, e_F) from recorded runs",

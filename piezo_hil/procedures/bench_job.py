@@ -4,7 +4,8 @@ It runs on the emulated twin whatever ``bridge.url`` says: it needs the twin's t
 and an exact copy of the initialised state for every row. ``init.rate_v_per_s`` and
 ``init.hold_s`` set the initialisation (the thesis's 0.1 V/s and 10 s by default),
 ``trajectory.periods`` the periods per row; ``--rows`` keeps the rows whose name contains one
-of the given words; ``--out`` writes the markdown table (default: no file).
+of the given words (separated by commas, or by semicolons when a word itself has a comma, as in
+"time harmonics 1,3,5"); ``--out`` writes the markdown table (default: no file).
 """
 
 from __future__ import annotations
@@ -16,11 +17,16 @@ from piezo_hil.bench import BenchOptions, format_table, markdown, run_bench
 from piezo_hil.jobs import JobContext
 
 
+def row_words(text: str) -> tuple[str, ...]:
+    """The words of ``--rows``: split on semicolons if there is one, else on commas; blanks dropped."""
+    sep = ";" if ";" in text else ","
+    return tuple(w.strip() for w in text.split(sep) if w.strip())
+
+
 def bench_options(ctx: JobContext) -> BenchOptions:
     c = ctx.config
-    rows = tuple(s for s in (ctx.args.get("rows") or "").split(",") if s.strip())
     return BenchOptions(init_rate_v_per_s=c.init.rate_v_per_s, hold_s=c.init.hold_s,
-                        periods=float(c.trajectory.periods), rows=tuple(s.strip() for s in rows))
+                        periods=float(c.trajectory.periods), rows=row_words(ctx.args.get("rows") or ""))
 
 
 def bench_job(ctx: JobContext) -> dict[str, Any]:
