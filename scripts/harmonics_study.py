@@ -20,12 +20,16 @@ could do on the 9 µm sine: a least-squares bound through the linearised loop).
 from __future__ import annotations
 
 import argparse
+import copy
 import math
 import sys
+from dataclasses import dataclass
 
 import numpy as np
 
 from piezo_hil import bench as B
+from piezo_hil.control.arc import ARCConfig
+from piezo_hil.hal import BridgeConfig
 from piezo_hil.trajectories import PseudoTriangle, Sine, table_3_2
 
 TRI = PseudoTriangle(2.4, 50.0)
@@ -127,22 +131,67 @@ def _frozen_disp(k: float) -> object:
 
 
 def d9span_rows() -> list[B.Row]:
-    return [B.Row("d9span", f"no basis (amplitudes frozen), k {k:g}", _frozen_disp(k), S9, 10_000, start_v=-2.0,
-                  anchor_offset_um=1.5, needs_dynamics=True) for k in (7000.0, 8000.0)]
+    def row(name: str, make: object) -> B.Row:
+        return B.Row("d9span", name, make, S9, 10_000, start_v=-2.0, anchor_offset_um=1.5, needs_dynamics=True)  # type: ignore[arg-type]
+
+    return ([row(f"no basis (amplitudes frozen), k {k:g}", _frozen_disp(k)) for k in (7000.0, 8000.0)]
+            + [row("displacement 1, thesis's settings", B.arc_disp(9.0)),
+               row("displacement (1,), k 7000", B.arc_disp_twin(9.0, (1,), 7000.0))])
 
 
-def span_bound(rr: B.RowResult, ctx: B.BenchContext) -> str:
-    """The best any amplitudes of a basis could do: the mean period's error e0, the basis functions
-    passed through the linearised path from v to e (step fit × k_u, the ARC's integrator and
-    feedback, as ``harmonic_adapt_phases``), least squares. Displacement harmonics 1..3 against
-    time harmonics 1..5."""
-    res, r = rr.extra["result"], rr.row
-    n, dt = int(round(r.traj.period_s * r.rate_hz)), 1.0 / r.rate_hz
-    e0 = ((res.y_um - res.yd_um) * 1e3)[-10 * n:].reshape(10, n).mean(axis=0)
-    fit, ku = ctx.step_fit(), ctx.ku(r.rate_hz, r.start_v, 9.0)
-    ctrl = r.make(ctx.row(r))
-    cfg = ctrl.cfg
-    a, t1, t2, td = fit.fast_fraction, fit.tau1_s, fit.tau2_s, fit.delay_s
+def _mean_period(x: np.ndarray, n: int, periods: int = 10) -> np.ndarray:
+    return x[-periods * n:].reshape(periods, n).mean(axis=0)
+
+
+def _minimax(cols: np.ndarray, e0: np.ndarray) -> float:
+    """min over c of max |e0 - cols c| (a linear programme): the bound on e_F's periodic part."""
+    from scipy.optimize import linprog
+
+    n, m = cols.shape
+    # variables (c, t): minimise t subject to ±(e0 - cols c) <= t
+    a_ub = np.block([[-cols, -np.ones((n, 1))], [cols, -np.ones((n, 1))]])
+    b_ub = np.concatenate([-e0, e0])
+    sol = linprog(np.r_[np.zeros(m), 1.0], A_ub=a_ub, b_ub=b_ub, bounds=[(None, None)] * m + [(0, None)])
+    return float(sol.x[-1]) if sol.success else math.nan
+
+
+@dataclass(frozen=True)
+class Run:
+    """One tracking run's records (µm, V) and what the linearised path needs: the step's terms and k_u."""
+
+    y_um: np.ndarray
+    yd_um: np.ndarray
+    u_v: np.ndarray
+    theta: np.ndarray
+    period_s: float
+    rate_hz: int
+    cfg: ARCConfig
+    fit: object                       # fast_fraction, tau1_s, tau2_s, delay_s (a StepFit)
+    ku_um_per_v: float
+
+    @classmethod
+    def of_row(cls, rr: B.RowResult, ctx: B.BenchContext) -> Run:
+        res, r = rr.extra["result"], rr.row
+        return cls(res.y_um, res.yd_um, res.u_v, res.theta, r.traj.period_s, r.rate_hz, r.make(ctx.row(r)).cfg,
+                   ctx.step_fit(), ctx.ku(r.rate_hz, r.start_v, 9.0))
+
+
+def basis_bounds(run: Run, theta_free: bool = False) -> list[tuple[str, float, float, np.ndarray]]:
+    """The best any amplitudes of a basis could do on a run: the mean period's error e0, the basis
+    functions (and a constant, θ4) passed through the linearised path from v to e (step fit × k_u,
+    the ARC's integrator and feedback at θ̂(0), as ``harmonic_adapt_phases``), fitted by least
+    squares (what a gradient law's equilibrium is near: the path's phase is within ±26° from 100 to
+    700 Hz) and by minimax (max |e|, the periodic part of e_F: no adaptation law aims at it). With
+    ``theta_free`` the regressor columns of θ1..θ3 (eq. 3.11: -ẏ_d, -x1, x2 over the mean period)
+    are fitted too: a change δθ̂ enters v as -φᵀδθ̂, through the same path (to first order: the
+    path's θ̂2, θ̂3 and the run's u are kept). Bases: displacement harmonics of period 2L (ours: one
+    trajectory period, s advances 2L) and L (the span), displacement 1 with its copy weighted by
+    |ẏ_d| (ḋ_g = d_g'(s) ṡ in eq. 4.4), and time harmonics 1..5. Returns (name, max left by the
+    least-squares fit, by the minimax fit, the least-squares coefficients; θ1..3's last)."""
+    n, dt = int(round(run.period_s * run.rate_hz)), 1.0 / run.rate_hz
+    e0 = _mean_period((run.y_um - run.yd_um) * 1e3, n)
+    fit, ku, cfg = run.fit, run.ku_um_per_v, run.cfg
+    a, t1, t2, td = (float(getattr(fit, x)) for x in ("fast_fraction", "tau1_s", "tau2_s", "delay_s"))
 
     def path(w: float) -> complex:
         s, z = 1j * w, complex(math.cos(w * dt), math.sin(w * dt))
@@ -153,18 +202,196 @@ def span_bound(rr: B.RowResult, ctx: B.BenchContext) -> str:
 
     f = np.fft.rfftfreq(n, dt)
     hf = np.array([path(2 * math.pi * max(x, 1e-3)) for x in f])
-    yd_dot = np.gradient(res.yd_um, dt)[-n:]
-    s_um = np.cumsum(np.abs(yd_dot)) * dt
+    yd_dot = _mean_period(np.gradient(run.yd_um, dt), n)
+    s_um = np.cumsum(np.abs(yd_dot)) * dt              # s(t) = ∫|ẏ_d| dt over the period (eq. 4.25)
     t = np.arange(n) * dt
+    span = float(np.ptp(_mean_period(run.yd_um, n)))
+    theta_cols = [-yd_dot, -_mean_period(run.y_um, n), _mean_period(run.u_v, n)] if theta_free else []
+    w_dot = np.abs(yd_dot) / np.abs(yd_dot).max()
+
+    def disp(period: float, hs: tuple[int, ...]) -> list[np.ndarray]:
+        return [g(m * s_um * 2 * math.pi / period) for m in hs for g in (np.cos, np.sin)]
+
     out = []
-    for name, basis in (("displacement 1", [np.cos(s_um * 2 * math.pi / 18.0), np.sin(s_um * 2 * math.pi / 18.0)]),
-                        ("displacement 1..3", [g(m * s_um * 2 * math.pi / 18.0) for m in (1, 2, 3) for g in (np.cos, np.sin)]),
-                        ("time 1..5", [g(2 * math.pi * 100.0 * m * t) for m in range(1, 6) for g in (np.cos, np.sin)])):
-        cols = [np.fft.irfft(np.fft.rfft(b) * hf, n) * 1e3 for b in [np.ones(n)] + basis]
-        th = np.linalg.lstsq(np.array(cols).T, e0, rcond=None)[0]
-        left = e0 - np.array(cols).T @ th
-        out.append(f"{name}: max {np.abs(left).max():.0f} rms {left.std():.0f}")
-    return f"e0 max {np.abs(e0).max():.0f} nm; best amplitudes leave " + ", ".join(out)
+    for name, basis in (("none", []),
+                        ("displacement 1, period 2L", disp(2 * span, (1,))),
+                        ("displacement 1..3, period 2L", disp(2 * span, (1, 2, 3))),
+                        ("displacement 1, period L", disp(span, (1,))),
+                        ("displacement 1..3, period L", disp(span, (1, 2, 3))),
+                        ("displacement 1 and |ẏd|·it, 2L", disp(2 * span, (1,)) + [w_dot * b for b in disp(2 * span, (1,))]),
+                        ("time 1..5", [g(2 * math.pi * m * t / run.period_s) for m in range(1, 6)
+                                       for g in (np.cos, np.sin)])):
+        cols = np.array([np.fft.irfft(np.fft.rfft(b) * hf, n) * 1e3 for b in [np.ones(n)] + basis + theta_cols]).T
+        c = np.linalg.lstsq(cols, e0, rcond=None)[0]
+        out.append((name, float(np.abs(e0 - cols @ c).max()), _minimax(cols, e0), c))
+    return out
+
+
+def span_bound(run: Run) -> str:
+    """:func:`basis_bounds` with the amplitudes only and with θ1..θ3 free, as printed lines."""
+    n = int(round(run.period_s * run.rate_hz))
+    e0 = _mean_period((run.y_um - run.yd_um) * 1e3, n)
+    th = run.theta[-10 * n:].mean(axis=0)[:3]
+    lines = [f"e0 max {np.abs(e0).max():.0f} nm, θ̂1..3 over the last periods {th[0]:.3f} {th[1]:.0f} {th[2]:.0f}; "
+             "the best amplitudes leave max (least squares / minimax) nm:"]
+    fixed, free = basis_bounds(run), basis_bounds(run, theta_free=True)
+    for (name, ls0, mm0, _), (_, ls1, mm1, c) in zip(fixed, free):
+        lines.append(f"{name:32s} θ̂ fixed {ls0:5.1f} / {mm0:5.1f} | θ1..3 free {ls1:5.1f} / {mm1:5.1f} "
+                     f"(least squares at θ̂1..3 {th[0] + c[-3]:.3f} {th[1] + c[-2]:.0f} {th[2] + c[-1]:.0f})")
+    return "\n    ".join(lines)
+
+
+# --- d9dahl: the same rows on a plant that is the thesis's Dahl model (bench-facts' k, σ, h1..h4) ------
+@dataclass(frozen=True)
+class DahlStep:
+    """The thesis's step (§3.2.2): 0.82/(1.52e-4 s + 1) + 0.18/(2.36e-3 s + 1), one 10 kHz sample of delay."""
+
+    fast_fraction: float = 0.82
+    tau1_s: float = 1.52e-4
+    tau2_s: float = 2.36e-3
+    delay_s: float = 1e-4
+
+
+def dahl_params() -> object:
+    from piezo_hil.models.dahl import THESIS_PARAMS, DahlParams
+    return DahlParams(k=THESIS_PARAMS.k, sigma=THESIS_PARAMS.sigma, h=THESIS_PARAMS.h, u0=-2.0, y0=-3.0)
+
+
+class DahlStage:
+    """u (V) → the extended Dahl model as the plant's hysteresis g(u) (µm, solved sample by sample,
+    ``simulate_dahl_plant``) → the step's two first-order terms (exact for g held over a tick) →
+    one sample of measurement delay → Gaussian sensor noise. Starts as after the full-loop
+    initialisation, at rest at u = -2 V (y = -3 µm)."""
+
+    def __init__(self, noise_um: float = 0.0012, seed: int = 1, dyn: DahlStep = DahlStep()) -> None:
+        from piezo_hil.models.dahl import DahlModel
+        self.p = dahl_params()
+        self.model = DahlModel(self.p)
+        self.model.reset_initialised()
+        self.dyn = dyn
+        self.rng = np.random.default_rng(seed)
+        self.noise = noise_um
+        g0 = self.model.y_um
+        self.x = [dyn.fast_fraction * g0, (1.0 - dyn.fast_fraction) * g0]
+        self.y_prev = g0
+
+    def apply(self, u_v: float, dt: float) -> float:
+        """Apply u for one tick; return the measurement taken at the end of it (one sample late)."""
+        from piezo_hil.identification.hysteresis import simulate_dahl_plant
+        g = float(simulate_dahl_plant(self.p, [u_v], self.model)[0])
+        d = self.dyn
+        for i, (frac, tau) in enumerate(((d.fast_fraction, d.tau1_s), (1.0 - d.fast_fraction, d.tau2_s))):
+            a = math.exp(-dt / tau)
+            self.x[i] = a * self.x[i] + (1.0 - a) * frac * g
+        meas, self.y_prev = self.y_prev, self.x[0] + self.x[1]
+        return meas + self.rng.normal(0.0, self.noise)
+
+
+def dahl_track(ctrl: object, traj: object, rate_hz: int = 10_000, periods: float = 20.0,
+               anchor_offset_um: float = 1.5, seed: int = 1) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The benchmark's tracking loop (trajectory filter of eq. 3.24 from the stage's position) on a
+    :class:`DahlStage`. Returns y, y_d (µm), u (V) and θ̂ per tick."""
+    from piezo_hil.control.trajectory_filter import TrajectoryFilter
+
+    plant, dt = DahlStage(seed=seed), 1.0 / rate_hz
+    n = int(round(periods * traj.period_s * rate_hz))             # type: ignore[attr-defined]
+    t = np.arange(n) * dt
+    yr, yrd, yrdd = traj.evaluate(t)                                # type: ignore[attr-defined]
+    y0 = plant.y_prev
+    yr = yr + y0 + anchor_offset_um
+    u = -2.0
+    ctrl.reset(y0, u)                                               # type: ignore[attr-defined]
+    filt = TrajectoryFilter()
+    filt.reset(y0, 0.0, float(yr[0]), float(yrd[0]))
+    y, ys, yds, us, ths = y0, [], [], [], []
+    for k in range(n):
+        r = filt.step(float(yr[k]), float(yrd[k]), float(yrdd[k]), dt)
+        u = ctrl.step(y, r, dt)                                     # type: ignore[attr-defined]
+        ys.append(y)
+        yds.append(r[0])
+        us.append(u)
+        ths.append(ctrl.theta)                                      # type: ignore[attr-defined]
+        y = plant.apply(u, dt)
+    return np.array(ys), np.array(yds), np.array(us), np.array(ths)
+
+
+def loop_branches(u: np.ndarray, y: np.ndarray, grid: np.ndarray) -> tuple[np.ndarray, float]:
+    """A quasi-static loop's width: (u_ascending(y) - u_descending(y)) at the fractions ``grid`` of its
+    span, in V, and its chord slope (µm/V)."""
+    top = int(np.argmax(u))
+    ya, ua, yd_, ud = y[:top + 1], u[:top + 1], y[top:][::-1], u[top:][::-1]
+    lo, hi = float(y.min()), float(y.max())
+    yy = lo + grid * (hi - lo)
+    wa = np.interp(yy, np.maximum.accumulate(ya), ua)
+    wd = np.interp(yy, np.maximum.accumulate(yd_), ud)
+    return wa - wd, (hi - lo) / float(np.ptp(u))
+
+
+def _quasi_static_cycle(stream: object, a_v: float, rate_hz: int = 10_000, freq_hz: float = 1.0,
+                        cycles: int = 3) -> tuple[np.ndarray, np.ndarray]:
+    n = int(round(rate_hz / freq_hz))
+    tt = np.arange(cycles * n + 1) / rate_hz
+    u = -2.0 + a_v * 0.5 * (1.0 - np.cos(2 * math.pi * freq_hz * tt))
+    y = stream(u)                                                    # type: ignore[operator]
+    return u[-n - 1:], y[-n - 1:]
+
+
+def d9dahl(opts: B.BenchOptions) -> str:
+    """The 9 µm displacement rows and their bounds on the Dahl plant, and the 9 µm minor loop of
+    the twin beside the Dahl model's (quasi-static, 1 Hz, from -2 V after the initialisation)."""
+    from piezo_hil.identification.hysteresis import simulate_dahl_plant
+    from piezo_hil.models.dahl import DahlModel
+
+    out = []
+    # the Dahl model's 9 µm loop and its k_u
+    def dahl_stream(u: np.ndarray) -> np.ndarray:
+        m = DahlModel(dahl_params())
+        m.reset_initialised()
+        return simulate_dahl_plant(dahl_params(), u, m)
+
+    grid = np.linspace(0.1, 0.9, 9)
+    a_v = 9.0 / 1.5
+    for _ in range(3):
+        u, y = _quasi_static_cycle(dahl_stream, a_v)
+        width_d, ku_d = loop_branches(u, y, grid)
+        a_v = 9.0 / ku_d
+    # the twin's
+    from piezo_hil.models.dahl import THESIS_PARAMS
+    ctx = B.BenchContext(opts, THESIS_PARAMS)
+    try:
+        ku_t = ctx.ku(10_000, -2.0, 9.0)
+        b = copy.deepcopy(ctx.held(10_000, -2.0))
+        try:
+            b.configure(BridgeConfig(sample_rate_hz=10_000, safe_v=-2.0, **B.BENCH_BRIDGE))
+            b.arm()
+            u_t, y_t = _quasi_static_cycle(lambda uu: b.stream(uu).y_um, 9.0 / ku_t)
+            b.disarm()
+        finally:
+            b.close()
+    finally:
+        ctx.close()
+    width_t, ku_t2 = loop_branches(u_t, y_t, grid)
+    out.append(f"9 µm minor loop from -2 V, 1 Hz: k_u twin {ku_t2:.3f}, Dahl {ku_d:.3f} µm/V; width "
+               "u_asc - u_desc × k_u (µm) at 10..90 % of the span:")
+    out.append("  twin " + " ".join(f"{w * ku_t2:5.2f}" for w in width_t))
+    out.append("  Dahl " + " ".join(f"{w * ku_d:5.2f}" for w in width_d))
+    # the rows
+    dyn = DahlStep()
+    for name, make in (("displacement 1, thesis's settings", B.arc_disp(9.0)),
+                       ("displacement (1,), k 7000", B.arc_disp_twin(9.0, (1,), 7000.0)),
+                       ("displacement (1,), k 8000", B.arc_disp_twin(9.0, (1,), 8000.0)),
+                       ("no basis (amplitudes frozen), k 7000", _frozen_disp(7000.0))):
+        ctrl = make(None)                                            # type: ignore[arg-type]
+        y, yd, u, th = dahl_track(ctrl, S9, seed=opts.seed)
+        e = (y - yd) * 1e3
+        n2 = 2 * int(round(S9.period_s * 10_000))
+        line = (f"Dahl plant | {name:40s} {np.abs(e).max():6.1f} / {math.sqrt(np.mean(e ** 2)):6.2f} / "
+                f"{np.abs(e[-n2:]).max():6.2f}")
+        res = type("R", (), {"y_um": y, "yd_um": yd})()
+        line += " | " + decompose(res, S9.period_s, 10_000)
+        line += "\n    " + span_bound(Run(y, yd, u, th, S9.period_s, 10_000, ctrl.cfg, dyn, ku_d))   # type: ignore[attr-defined]
+        out.append(line)
+    return "\n".join(out)
 
 
 PARTS = {"tri": tri_rows, "d9": d9_rows, "t33": t33_rows, "s10": s10_rows, "d9span": d9span_rows}
@@ -193,8 +420,12 @@ def main(argv: list[str] | None = None) -> int:
                           hold_s=10.0 if a.init == "thesis" else 0.5, seed=a.seed, cost_ticks=10,
                           keep_results=True)
     for part in (p.strip() for p in a.part.split(",") if p.strip()):
+        if part == "d9dahl":
+            print(f"== d9dahl, seed {a.seed}, {a.init} initialisation ==")
+            print(d9dahl(opts), flush=True)
+            continue
         if part not in PARTS:
-            ap.error(f"unknown part {part!r}; choose from {', '.join(PARTS)}")
+            ap.error(f"unknown part {part!r}; choose from {', '.join(PARTS)}, d9dahl")
         run = B.run_bench(opts, rows=PARTS[part](),
                           progress=lambda name, i, n: print(f"  [{i}/{n - 1}] {name}", file=sys.stderr, flush=True))
         print(f"== {part}, seed {a.seed}, {a.init} initialisation ==")
@@ -214,7 +445,7 @@ def main(argv: list[str] | None = None) -> int:
             if res is not None and r.traj.period_s:
                 line += " | " + decompose(res, r.traj.period_s, r.rate_hz)
             if part == "d9span" and run.context is not None:
-                line += "\n    " + span_bound(rr, run.context)
+                line += "\n    " + span_bound(Run.of_row(rr, run.context))
             print(line, flush=True)
     return 0
 
