@@ -332,6 +332,29 @@ def arc_disp_twin(span_um: float, harmonics: Sequence[int], k: float,
     return make
 
 
+def identified_bounds(c: RowContext, cfg: ARCConfig) -> ARCConfig:
+    """``cfg`` with θmin/θmax of θ1..θ4 derived (§3.4.1, ``arc_bounds``) from ranges about what was
+    identified (``ranges_from_identified``: the step fit, the row's k_u × (0.74, 1.26), offset 0.1 ×
+    the row's span) instead of the thesis's stage's; θ̂(0) is moved inside, the basis amplitudes'
+    bounds are kept."""
+    from piezo_hil.identification.dynamics import arc_bounds, ranges_from_identified
+
+    lo, hi = arc_bounds(ranges_from_identified(c.step_fit, c.ku, c.span_um))
+    th0 = tuple(min(max(t, a), b) for t, a, b in zip(cfg.theta0[:4], lo, hi))
+    return cfg.with_(theta0=th0 + cfg.theta0[4:], theta_min=lo + cfg.theta_min[4:], theta_max=hi + cfg.theta_max[4:])
+
+
+def arc_disp_identified(span_um: float, harmonics: Sequence[int] = (1,), k: float = 7000.0) -> Callable[[RowContext], ARC]:
+    """§4.6 (displacement harmonics over twice the span) with θ̂1..θ̂3(0) identified, θ̂4(0) at rest
+    and the bounds of θ1..θ4 from ranges about the identified values (:func:`identified_bounds`);
+    the gains of :func:`arc_disp_twin` (k, Γ1..3 scaled to the span, 2e5 for the amplitudes, ±500)."""
+    def make(c: RowContext) -> ARC:
+        base = arc_disp_twin(span_um, harmonics, k)(c)
+        cfg = identified_bounds(c, base.cfg)
+        return ARC(c.identified(cfg), base.basis)
+    return make
+
+
 def _dahl_ff_config(c: RowContext, span_um: float, n_extra: int = 0) -> ARCConfig:
     """:func:`arc_dahl`'s settings (chapter 3's, bounds from ku = (0.7, 1.2)·k of the model, Γ1..3
     scaled by (2.4/span)²) with ``n_extra`` basis amplitudes (θ̂(0) = 0, ±500, Γ 1e5) appended."""

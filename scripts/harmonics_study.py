@@ -28,7 +28,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from piezo_hil import bench as B
-from piezo_hil.control.arc import ARCConfig
+from piezo_hil.control.arc import ARC, ARCConfig
 from piezo_hil.hal import BridgeConfig
 from piezo_hil.trajectories import PseudoTriangle, Sine, table_3_2
 
@@ -119,6 +119,36 @@ def s10_rows() -> list[B.Row]:
             row("Dahl FF at g_d (bench)", B.arc_dahl(10.0, dynamics=True), True),
             row("Dahl FF at g_d, θ̂(0) id, k 7000", B.arc_dahl_identified(10.0, 7000.0), True),
             row("Dahl FF at g_d, θ̂(0) id, k 6000", B.arc_dahl_identified(10.0, 6000.0), True)]
+
+
+def _with_identified_bounds(make: object) -> object:
+    """A row's ARC with θ1..θ4's bounds from ranges about the identified values (``B.identified_bounds``)."""
+    def m(c: B.RowContext) -> object:
+        ctrl = make(c)                                               # type: ignore[operator]
+        return ARC(B.identified_bounds(c, ctrl.cfg), ctrl.basis)
+    return m
+
+
+def idb_rows() -> list[B.Row]:
+    """Identified bounds against the thesis's on the Table 3.1, §4.5.2 and 9 µm rows (defaults unchanged)."""
+    s24 = Sine(2.4, 100.0)
+    rows = []
+    for name, make, rate in (("T31 ARC, thesis's settings", B.arc_thesis, 50_000),
+                             ("T31 ARC, identified θ̂(0)", B.arc_identified, 50_000),
+                             ("T452 time 1,3,5, identified θ̂(0), k, Γ × θ̂1/1.6", B.arc_time_scaled(100.0), 10_000),
+                             ("T452 time 1..9, twin-tuned, ψ_n", B.arc_time_twin(100.0), 10_000)):
+        for tag, mk in (("thesis's bounds", make), ("identified bounds", _with_identified_bounds(make))):
+            rows.append(B.Row("idb", f"{name}, {tag}", mk, s24, rate, needs_dynamics=True))  # type: ignore[arg-type]
+
+    def d9(name: str, make: object) -> B.Row:
+        return B.Row("idb", name, make, S9, 10_000, start_v=-2.0, anchor_offset_um=1.5, needs_dynamics=True)  # type: ignore[arg-type]
+
+    rows.append(d9("D9 displacement 1, thesis's settings, identified bounds", _with_identified_bounds(B.arc_disp(9.0))))
+    for hs in ((1,), (1, 2, 3)):
+        for k in (5000.0, 6000.0, 7000.0):
+            rows.append(d9(f"D9 displacement {hs}, k {k:g}, thesis's θ̂(0) and bounds", B.arc_disp_twin(9.0, hs, k)))
+            rows.append(d9(f"D9 displacement {hs}, k {k:g}, identified θ̂(0) and bounds", B.arc_disp_identified(9.0, hs, k)))
+    return rows
 
 
 def _frozen_disp(k: float) -> object:
@@ -252,9 +282,11 @@ class DahlStep:
     delay_s: float = 1e-4
 
 
-def dahl_params() -> object:
+def dahl_params(curvature: bool = True) -> object:
+    """bench-facts' Dahl model (origin -2 V, -3 µm); without ``curvature`` h2..h4 = 0 (a symmetric loop)."""
     from piezo_hil.models.dahl import THESIS_PARAMS, DahlParams
-    return DahlParams(k=THESIS_PARAMS.k, sigma=THESIS_PARAMS.sigma, h=THESIS_PARAMS.h, u0=-2.0, y0=-3.0)
+    h = THESIS_PARAMS.h if curvature else (THESIS_PARAMS.h[0], 0.0, 0.0, 0.0)
+    return DahlParams(k=THESIS_PARAMS.k, sigma=THESIS_PARAMS.sigma, h=h, u0=-2.0, y0=-3.0)
 
 
 class DahlStage:
@@ -263,9 +295,10 @@ class DahlStage:
     one sample of measurement delay → Gaussian sensor noise. Starts as after the full-loop
     initialisation, at rest at u = -2 V (y = -3 µm)."""
 
-    def __init__(self, noise_um: float = 0.0012, seed: int = 1, dyn: DahlStep = DahlStep()) -> None:
+    def __init__(self, noise_um: float = 0.0012, seed: int = 1, dyn: DahlStep = DahlStep(),
+                 curvature: bool = True) -> None:
         from piezo_hil.models.dahl import DahlModel
-        self.p = dahl_params()
+        self.p = dahl_params(curvature)
         self.model = DahlModel(self.p)
         self.model.reset_initialised()
         self.dyn = dyn
@@ -288,12 +321,13 @@ class DahlStage:
 
 
 def dahl_track(ctrl: object, traj: object, rate_hz: int = 10_000, periods: float = 20.0,
-               anchor_offset_um: float = 1.5, seed: int = 1) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+               anchor_offset_um: float = 1.5, seed: int = 1,
+               curvature: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """The benchmark's tracking loop (trajectory filter of eq. 3.24 from the stage's position) on a
     :class:`DahlStage`. Returns y, y_d (µm), u (V) and θ̂ per tick."""
     from piezo_hil.control.trajectory_filter import TrajectoryFilter
 
-    plant, dt = DahlStage(seed=seed), 1.0 / rate_hz
+    plant, dt = DahlStage(seed=seed, curvature=curvature), 1.0 / rate_hz
     n = int(round(periods * traj.period_s * rate_hz))             # type: ignore[attr-defined]
     t = np.arange(n) * dt
     yr, yrd, yrdd = traj.evaluate(t)                                # type: ignore[attr-defined]
@@ -343,18 +377,21 @@ def d9dahl(opts: B.BenchOptions) -> str:
     from piezo_hil.models.dahl import DahlModel
 
     out = []
-    # the Dahl model's 9 µm loop and its k_u
-    def dahl_stream(u: np.ndarray) -> np.ndarray:
-        m = DahlModel(dahl_params())
-        m.reset_initialised()
-        return simulate_dahl_plant(dahl_params(), u, m)
-
+    # the Dahl model's 9 µm loop and its k_u (with and without h2..h4)
     grid = np.linspace(0.1, 0.9, 9)
-    a_v = 9.0 / 1.5
-    for _ in range(3):
-        u, y = _quasi_static_cycle(dahl_stream, a_v)
-        width_d, ku_d = loop_branches(u, y, grid)
-        a_v = 9.0 / ku_d
+    ku_d: dict[bool, float] = {}
+    width_d: dict[bool, np.ndarray] = {}
+    for curv in (True, False):
+        def dahl_stream(u: np.ndarray, curv: bool = curv) -> np.ndarray:
+            m = DahlModel(dahl_params(curv))
+            m.reset_initialised()
+            return simulate_dahl_plant(dahl_params(curv), u, m)
+
+        a_v = 9.0 / 1.5
+        for _ in range(3):
+            u, y = _quasi_static_cycle(dahl_stream, a_v)
+            width_d[curv], ku_d[curv] = loop_branches(u, y, grid)
+            a_v = 9.0 / ku_d[curv]
     # the twin's
     from piezo_hil.models.dahl import THESIS_PARAMS
     ctx = B.BenchContext(opts, THESIS_PARAMS)
@@ -371,30 +408,32 @@ def d9dahl(opts: B.BenchOptions) -> str:
     finally:
         ctx.close()
     width_t, ku_t2 = loop_branches(u_t, y_t, grid)
-    out.append(f"9 µm minor loop from -2 V, 1 Hz: k_u twin {ku_t2:.3f}, Dahl {ku_d:.3f} µm/V; width "
+    out.append(f"9 µm minor loop from -2 V, 1 Hz: k_u twin {ku_t2:.3f}, Dahl {ku_d[True]:.3f} µm/V; width "
                "u_asc - u_desc × k_u (µm) at 10..90 % of the span:")
     out.append("  twin " + " ".join(f"{w * ku_t2:5.2f}" for w in width_t))
-    out.append("  Dahl " + " ".join(f"{w * ku_d:5.2f}" for w in width_d))
+    out.append("  Dahl " + " ".join(f"{w * ku_d[True]:5.2f}" for w in width_d[True]))
     # the rows
     dyn = DahlStep()
-    for name, make in (("displacement 1, thesis's settings", B.arc_disp(9.0)),
-                       ("displacement (1,), k 7000", B.arc_disp_twin(9.0, (1,), 7000.0)),
-                       ("displacement (1,), k 8000", B.arc_disp_twin(9.0, (1,), 8000.0)),
-                       ("no basis (amplitudes frozen), k 7000", _frozen_disp(7000.0))):
+    for curv, name, make in ((True, "displacement 1, thesis's settings", B.arc_disp(9.0)),
+                             (True, "displacement (1,), k 7000", B.arc_disp_twin(9.0, (1,), 7000.0)),
+                             (True, "no basis (amplitudes frozen), k 7000", _frozen_disp(7000.0)),
+                             (False, "displacement 1, thesis's settings", B.arc_disp(9.0)),
+                             (False, "displacement (1,), k 7000", B.arc_disp_twin(9.0, (1,), 7000.0))):
         ctrl = make(None)                                            # type: ignore[arg-type]
-        y, yd, u, th = dahl_track(ctrl, S9, seed=opts.seed)
+        y, yd, u, th = dahl_track(ctrl, S9, seed=opts.seed, curvature=curv)
         e = (y - yd) * 1e3
         n2 = 2 * int(round(S9.period_s * 10_000))
-        line = (f"Dahl plant | {name:40s} {np.abs(e).max():6.1f} / {math.sqrt(np.mean(e ** 2)):6.2f} / "
+        plant = "Dahl plant" if curv else "Dahl plant, h2..h4 = 0"
+        line = (f"{plant:22s} | {name:38s} {np.abs(e).max():6.1f} / {math.sqrt(np.mean(e ** 2)):6.2f} / "
                 f"{np.abs(e[-n2:]).max():6.2f}")
         res = type("R", (), {"y_um": y, "yd_um": yd})()
         line += " | " + decompose(res, S9.period_s, 10_000)
-        line += "\n    " + span_bound(Run(y, yd, u, th, S9.period_s, 10_000, ctrl.cfg, dyn, ku_d))   # type: ignore[attr-defined]
+        line += "\n    " + span_bound(Run(y, yd, u, th, S9.period_s, 10_000, ctrl.cfg, dyn, ku_d[curv]))  # type: ignore[attr-defined]
         out.append(line)
     return "\n".join(out)
 
 
-PARTS = {"tri": tri_rows, "d9": d9_rows, "t33": t33_rows, "s10": s10_rows, "d9span": d9span_rows}
+PARTS = {"tri": tri_rows, "d9": d9_rows, "t33": t33_rows, "s10": s10_rows, "d9span": d9span_rows, "idb": idb_rows}
 
 
 def decompose(res: object, period_s: float, rate_hz: int, n_periods: int = 10, n_harm: int = 12) -> str:

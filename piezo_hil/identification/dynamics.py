@@ -7,7 +7,8 @@
 - :func:`frequency_response`: small-amplitude stepped sines at several input offsets
   (fig. 3.4); gain and phase by least squares on sin, cos, 1 and t (drift removed).
 - :func:`arc_bounds`: θmin/θmax from the physical ranges of k_u, b0, τ and the offset, as
-  §3.4.1 derives them: θ1 = 1/(b0 ku), θ2 = 1/(τ b0 ku), θ3 = 1/(τ b0), |θ4| ≤ offset·θ2max.
+  §3.4.1 derives them: θ1 = 1/(b0 ku), θ2 = 1/(τ b0 ku), θ3 = 1/(τ b0), |θ4| ≤ offset·θ2max;
+  :func:`ranges_from_identified` places those ranges about the identified step and k_u.
 - :func:`save_controller_config` / :func:`load_controller_config`: the configuration a
   tracking run loads (versioned JSON).
 """
@@ -69,6 +70,33 @@ def ranges_from_step(fit: StepFit, ku: tuple[float, float] = (0.7, 1.2),
     (b0 0.82 → 0.6..0.9, τ 2.36 ms → 1..5 ms): b0·(0.73, 1.10), τ·(0.42, 2.1)."""
     b0 = (max(0.05, 0.73 * fit.fast_fraction), min(0.98, 1.10 * fit.fast_fraction))
     return PhysicalRanges(ku=ku, b0=b0, tau_s=(0.42 * fit.tau2_s, 2.1 * fit.tau2_s), offset=offset)
+
+
+# The thesis's ranges (§3.4.1) as margins about its identified values: k_u 0.7-1.2 µm/V about their
+# middle 0.95 is ×(0.737, 1.263); b0 0.6-0.9 about the measured 0.82 is ×(0.73, 1.10); τ 1-5 ms about
+# the measured 2.36 ms is ×(0.42, 2.1); the offset 0.25 µm is for a loop spanning under 2.5 µm (0.1 × span).
+KU_MARGIN = (0.7 / 0.95, 1.2 / 0.95)
+OFFSET_PER_SPAN = 0.25 / 2.5
+
+
+def ranges_from_identified(fit: StepFit, ku_um_per_v: float, span_um: float,
+                           ku_margin: tuple[float, float] = KU_MARGIN,
+                           offset_per_span: float = OFFSET_PER_SPAN) -> PhysicalRanges:
+    """§3.4.1's ranges placed about what was identified on this stage: k_u (the loop's chord slope,
+    :func:`loop_slope`) × ``ku_margin``, b0 and τ about the step fit as :func:`ranges_from_step`, and
+    the offset ``offset_per_span`` × the loop's span (µm). The thesis's ranges are its own stage's
+    (k_u 0.7-1.2); a stage whose loop is steeper (the twin's 9 µm loop from -2 V: 1.5 µm/V) has its
+    true θ1 = 1/(b0 k_u) below the thesis's θ1min, and :func:`with_identified_theta0` clamps θ̂1(0)."""
+    if not (ku_um_per_v > 0.0 and math.isfinite(ku_um_per_v)):
+        raise ConfigError(f"ranges_from_identified: ku_um_per_v={ku_um_per_v} must be a finite number > 0")
+    if not (span_um > 0.0 and math.isfinite(span_um)):
+        raise ConfigError(f"ranges_from_identified: span_um={span_um} must be a finite number > 0")
+    lo, hi = ku_margin
+    if not 0.0 < lo < 1.0 < hi:
+        raise ConfigError(f"ranges_from_identified: ku_margin={ku_margin} must satisfy 0 < low < 1 < high")
+    if not offset_per_span >= 0.0:
+        raise ConfigError(f"ranges_from_identified: offset_per_span={offset_per_span} must be >= 0")
+    return ranges_from_step(fit, ku=(lo * ku_um_per_v, hi * ku_um_per_v), offset=offset_per_span * span_um)
 
 
 def arc_config_from_ranges(r: PhysicalRanges, base: ARCConfig | None = None) -> ARCConfig:
