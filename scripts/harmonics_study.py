@@ -14,7 +14,12 @@ rest (noise and what the loop adds), and the amplitudes of the periodic part's f
 
 Parts: tri (50 Hz pseudo-triangle, §4.5.2), d9 (9 µm 100 Hz sine, §4.6.2), t33 (Table 3.3),
 s10 (10 µm 100 Hz sine, §3.5.1), d9span (the best any displacement- or time-harmonic amplitudes
-could do on the 9 µm sine: a least-squares bound through the linearised loop).
+could do on the 9 µm sine, with θ̂1..θ̂3 as adapted and with them free: least-squares and minimax
+bounds through the linearised loop, ω_s at period 2L and L), d9fix (displacement harmonic 1 with
+θ̂1..θ̂3 held where d9span's θ-free fit puts them), idb (bounds from ranges about the identified
+values against the thesis's, on the Table 3.1, §4.5.2 and 9 µm rows), d9dahl (the 9 µm rows and
+bounds on a plant that is the thesis's Dahl model with its step dynamics, and the twin's 9 µm minor
+loop beside the model's).
 """
 
 from __future__ import annotations
@@ -158,6 +163,27 @@ def _frozen_disp(k: float) -> object:
         ctrl = B.arc_disp_twin(9.0, (1,), k)(c)
         return type(ctrl)(ctrl.cfg.with_(gamma=ctrl.cfg.gamma[:4] + (0.0, 0.0)), ctrl.basis)
     return make
+
+
+def _theta_held(k: float, theta: tuple[float, float, float], amplitude_bound: float = 500.0) -> object:
+    """Displacement harmonic 1 with θ̂1..θ̂3 held (Γ1..3 = 0) at ``theta``: where ``d9span``'s
+    θ-free least squares put them; θ2's lower bound opened to take them."""
+    def make(c: B.RowContext) -> object:
+        ctrl = B.arc_disp_twin(9.0, (1,), k)(c)
+        cfg = B._amplitudes_within(ctrl.cfg, amplitude_bound)
+        cfg = cfg.with_(theta_min=(0.5, -500.0, 100.0) + cfg.theta_min[3:], theta0=tuple(theta) + cfg.theta0[3:],
+                        gamma=(0.0, 0.0, 0.0) + cfg.gamma[3:])
+        return type(ctrl)(cfg, ctrl.basis)
+    return make
+
+
+def d9fix_rows() -> list[B.Row]:
+    return [B.Row("d9fix", f"displacement 1, k 7000, θ̂1..3 held at {th}", _theta_held(7000.0, th), S9, 10_000,
+                  start_v=-2.0, anchor_offset_um=1.5)
+            for th in ((1.123, 211.0, 513.0), (1.111, 185.0, 494.0), (1.0, 250.0, 560.0))] + \
+        [B.Row("d9fix", f"displacement 1, k 7000, θ̂1..3 held at {th}, amplitudes ±1500",
+               _theta_held(7000.0, th, 1500.0), S9, 10_000, start_v=-2.0, anchor_offset_um=1.5)
+         for th in ((1.123, 211.0, 513.0), (1.111, 185.0, 494.0))]
 
 
 def d9span_rows() -> list[B.Row]:
@@ -417,8 +443,10 @@ def d9dahl(opts: B.BenchOptions) -> str:
     for curv, name, make in ((True, "displacement 1, thesis's settings", B.arc_disp(9.0)),
                              (True, "displacement (1,), k 7000", B.arc_disp_twin(9.0, (1,), 7000.0)),
                              (True, "no basis (amplitudes frozen), k 7000", _frozen_disp(7000.0)),
-                             (False, "displacement 1, thesis's settings", B.arc_disp(9.0)),
-                             (False, "displacement (1,), k 7000", B.arc_disp_twin(9.0, (1,), 7000.0))):
+                             (True, "displacement (1,), k 6000", B.arc_disp_twin(9.0, (1,), 6000.0)),
+                             # without h2..h4 the loop is steeper at its ends: k 7000 and 8000 diverge
+                             (False, "displacement (1,), k 6000", B.arc_disp_twin(9.0, (1,), 6000.0)),
+                             (False, "no basis (amplitudes frozen), k 6000", _frozen_disp(6000.0))):
         ctrl = make(None)                                            # type: ignore[arg-type]
         y, yd, u, th = dahl_track(ctrl, S9, seed=opts.seed, curvature=curv)
         e = (y - yd) * 1e3
@@ -433,7 +461,7 @@ def d9dahl(opts: B.BenchOptions) -> str:
     return "\n".join(out)
 
 
-PARTS = {"tri": tri_rows, "d9": d9_rows, "t33": t33_rows, "s10": s10_rows, "d9span": d9span_rows, "idb": idb_rows}
+PARTS = {"tri": tri_rows, "d9": d9_rows, "t33": t33_rows, "s10": s10_rows, "d9span": d9span_rows, "idb": idb_rows, "d9fix": d9fix_rows}
 
 
 def decompose(res: object, period_s: float, rate_hz: int, n_periods: int = 10, n_harm: int = 12) -> str:
