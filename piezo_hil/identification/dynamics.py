@@ -86,7 +86,8 @@ def ranges_from_identified(fit: StepFit, ku_um_per_v: float, span_um: float,
     :func:`loop_slope`) × ``ku_margin``, b0 and τ about the step fit as :func:`ranges_from_step`, and
     the offset ``offset_per_span`` × the loop's span (µm). The thesis's ranges are its own stage's
     (k_u 0.7-1.2); a stage whose loop is steeper (the twin's 9 µm loop from -2 V: 1.5 µm/V) has its
-    true θ1 = 1/(b0 k_u) below the thesis's θ1min, and :func:`with_identified_theta0` clamps θ̂1(0)."""
+    true θ1 = 1/(b0 k_u) below the thesis's θ1min (there :func:`with_identified_theta0` clamps θ̂1(0)
+    to 0.9); these ranges hold it."""
     if not (ku_um_per_v > 0.0 and math.isfinite(ku_um_per_v)):
         raise ConfigError(f"ranges_from_identified: ku_um_per_v={ku_um_per_v} must be a finite number > 0")
     if not (span_um > 0.0 and math.isfinite(span_um)):
