@@ -17,8 +17,17 @@ What one run does:
 4. the per-tick cost of each controller: its ``step`` replayed over the run's own samples,
    timed in this process (CPU-bound, noisy on a shared machine).
 
-The sensor-noise floor of e_F is measured the same way as e_F: the stage held still after the
-initialisation, max |y - mean y| over windows of two 100 Hz periods, mean over the windows.
+Two noise floors of e_F (docs/control.md, "Noise floors"):
+
+* open loop (``noise_floor_nm``): the stage held still after the initialisation, no controller,
+  max |y - mean y| over windows of two 100 Hz periods, mean over the windows;
+* closed loop (``closed_loop_floor``, for the rows marked ``closed_floor``, §4.5.2's sine rows): a
+  fresh controller of the row, from the same initialised state, at the same rate, holding the
+  sine's start point (a :class:`Hold` set point, nothing to track): e_F of that hold exactly as
+  the row's, and the mean over windows. In a feedback loop the sensor noise n reaches the measured
+  error as S·n; Bode's sensitivity integral makes the mean of |S|² at least 1, so no controller's
+  measured error is quieter than the open-loop floor, and the closed-loop one is what a controller
+  can reach.
 """
 
 from __future__ import annotations
@@ -37,11 +46,11 @@ from piezo_hil.control.harmonic import arc_displacement_harmonics, arc_time_harm
 from piezo_hil.control.pid import PID, PIDConfig
 from piezo_hil.control.smc import SlidingModeFF, SMCConfig
 from piezo_hil.hal import BridgeConfig, open_bridge
-from piezo_hil.metrics import TrackingMetrics
+from piezo_hil.metrics import ClosedLoopFloor, TrackingMetrics
 from piezo_hil.models.dahl import DahlModel, DahlParams
 from piezo_hil.procedures.initialise import InitConfig
 from piezo_hil.procedures.track import StartConfig, full_loop_initialise, track
-from piezo_hil.trajectories import PseudoTriangle, Sine, Trajectory, table_3_2
+from piezo_hil.trajectories import Hold, PseudoTriangle, Sine, Trajectory, table_3_2
 
 Thesis = tuple[float | None, float | None, float | None]     # e_M, L2, e_F (nm)
 
@@ -71,6 +80,7 @@ class Row:
     table33: tuple[str, str] | None = None   # (Bashash & Jalili max% / MSE, thesis ARC + Dahl FF max% / MSE)
     periods: float | None = None             # None: BenchOptions.periods
     needs_dynamics: bool = False             # the row uses the identified step: identify it before the rows run
+    closed_floor: bool = False               # also measure the row's closed-loop noise floor (closed_loop_floor)
 
 
 @dataclass
@@ -435,12 +445,12 @@ def all_rows() -> list[Row]:
         Row(T31, "SMC + Dahl inverse (baseline)", smc_dahl, sine, 50_000),
         Row(T31, "SMC + linear inverse (baseline)", smc_linear, sine, 50_000),
         Row(T452, "ARC + time harmonics 1,3,5, thesis's settings (§4.5.1)", arc_time(100.0), sine, 10_000,
-            (33.6, 4.36, 3.07)),
+            (33.6, 4.36, 3.07), closed_floor=True),
         Row(T452, "ARC + time harmonics 1,3,5, identified θ̂(0), k and Γ × θ̂1(0)/1.6", arc_time_scaled(100.0),
-            sine, 10_000, (33.6, 4.36, 3.07)),
+            sine, 10_000, (33.6, 4.36, 3.07), closed_floor=True),
         Row(T452, "ARC + time harmonics 1..9, twin-tuned, identified θ̂(0) and ψ_n", arc_time_twin(100.0),
-            sine, 10_000, (33.6, 4.36, 3.07)),
-        Row(T452, "ARC, identified θ̂(0)", arc_identified, sine, 10_000),
+            sine, 10_000, (33.6, 4.36, 3.07), closed_floor=True),
+        Row(T452, "ARC, identified θ̂(0)", arc_identified, sine, 10_000, closed_floor=True),
         Row(T452, "PI, no notch above Nyquist (baseline)", pid(10_000), sine, 10_000),
         Row(TRI, "ARC + time harmonics 1,3,5, thesis's settings", arc_time(50.0), tri, 10_000, (None, None, 7.22)),
         Row(TRI, "ARC + time harmonics 1,3,…,19, twin-tuned, identified θ̂(0) and ψ_n",
@@ -554,12 +564,19 @@ def controller_cost_us(make: Callable[[RowContext], Any], ctx: RowContext, res: 
 
 def noise_floor_nm(bridge: Any, rate_hz: int, start_v: float, period_s: float = 0.01, hold_s: float = 2.0,
                    settle_s: float = 0.5, bridge_opts: dict[str, Any] | None = None) -> float:
-    """The sensor-noise floor of e_F (nm) on ``bridge`` as it is (initialised, held at ``start_v``;
-    the caller passes a copy if it wants to keep it): the stage held still for ``hold_s``, the first
-    ``settle_s`` dropped, then :func:`piezo_hil.metrics.noise_floor_nm` over windows of two periods.
-    The bridge is closed at the end."""
+    """The open-loop sensor-noise floor of e_F (nm) on ``bridge`` as it is (initialised, held at
+    ``start_v``; the caller passes a copy if it wants to keep it): the stage held still for ``hold_s``,
+    no controller, the first ``settle_s`` dropped (:func:`held_record_um`), then
+    :func:`piezo_hil.metrics.noise_floor_nm` over windows of two periods. The bridge is closed."""
     from piezo_hil.metrics import noise_floor_nm as floor_of
 
+    return floor_of(held_record_um(bridge, rate_hz, start_v, hold_s, settle_s, bridge_opts), rate_hz, 2.0 * period_s)
+
+
+def held_record_um(bridge: Any, rate_hz: int, start_v: float, hold_s: float = 2.0, settle_s: float = 0.5,
+                   bridge_opts: dict[str, Any] | None = None) -> np.ndarray:
+    """The measured position (µm) of ``bridge`` as it is (initialised, held at ``start_v``), open loop
+    at ``start_v`` for ``hold_s``, the first ``settle_s`` dropped. The bridge is closed at the end."""
     b = bridge
     try:
         b.configure(BridgeConfig(sample_rate_hz=rate_hz, safe_v=start_v, **(BENCH_BRIDGE if bridge_opts is None
@@ -569,7 +586,38 @@ def noise_floor_nm(bridge: Any, rate_hz: int, start_v: float, period_s: float = 
         b.disarm()
     finally:
         b.close()
-    return floor_of(y, rate_hz, 2.0 * period_s)
+    return np.asarray(y, dtype=float)
+
+
+# The closed-loop floor's hold: twice the row's periods; the window statistic after this many periods.
+CLOSED_FLOOR_PERIODS_FACTOR = 2.0
+CLOSED_FLOOR_SETTLE_PERIODS = 10.0
+
+
+def closed_loop_floor(make: Callable[[RowContext], Any], ctx: RowContext, bridge: Any, traj: Trajectory,
+                      periods: float, keep: dict[str, Any] | None = None) -> ClosedLoopFloor:
+    """The closed-loop noise floor of a row: a fresh controller ``make(ctx)`` on ``bridge`` as it is
+    (the row's initialised state, held at ``ctx.start_v``; pass a copy to keep it; closed at the end),
+    at the row's rate, holding where the row starts (a :class:`Hold` of the row's period, anchored at
+    the measured start like the row) for ``CLOSED_FLOOR_PERIODS_FACTOR`` × ``periods`` periods.
+    e_F is that of the first ``periods`` periods, as the row's; the window statistic is taken after
+    ``CLOSED_FLOOR_SETTLE_PERIODS`` periods (``piezo_hil.metrics.closed_loop_floor``). ``keep``
+    receives the hold's TrackResult under "result"."""
+    from piezo_hil.metrics import closed_loop_floor as floor_of
+
+    if traj.period_s is None:
+        raise ValueError(f"closed_loop_floor: {traj.name} has no period (e_F's window is two periods)")
+    hold = Hold(0.0, traj.period_s)
+    b = bridge
+    try:
+        res = track(b, make(ctx), hold, rate_hz=ctx.rate_hz, periods=CLOSED_FLOOR_PERIODS_FACTOR * periods,
+                    initialise=None, start=None, held_v=ctx.start_v, bridge_opts=BENCH_BRIDGE)
+    finally:
+        b.close()
+    if keep is not None:
+        keep["result"] = res
+    return floor_of(res.t_s, res.y_um, res.yd_um, traj.period_s, periods * traj.period_s,
+                    min(CLOSED_FLOOR_SETTLE_PERIODS, periods / 2.0) * traj.period_s)
 
 
 @dataclass
@@ -618,6 +666,12 @@ def run_bench(opts: BenchOptions = BenchOptions(), rows: list[Row] | None = None
                 rr.measured, rr.true = res.metrics.get("measured"), res.metrics.get("true")
                 rr.extra["result"] = res if opts.keep_results else None
                 rr.cost_us = controller_cost_us(r.make, rc, res, r.rate_hz, opts.cost_ticks)
+                if r.closed_floor:
+                    try:
+                        rr.extra["closed_floor"] = closed_loop_floor(
+                            r.make, rc, copy.deepcopy(ctx.held(r.rate_hz, r.start_v)), r.traj, r.periods or opts.periods)
+                    except Exception as exc:  # noqa: BLE001 - the row's own figures stand
+                        rr.extra["closed_floor_error"] = f"{type(exc).__name__}: {exc}"
             except Exception as exc:  # noqa: BLE001 - a failing row is reported, the others still run
                 rr.error = f"{type(exc).__name__}: {exc}"
             rr.wall_s = time.perf_counter() - t0
@@ -645,6 +699,57 @@ def _indices(m: TrackingMetrics | None) -> str:
 
 def _t33(m: TrackingMetrics | None) -> str:
     return "–" if m is None else f"{m.max_error_pct:.2f} / {m.mse_um2:.1e}"
+
+
+def open_floor_line(run: BenchRun) -> str:
+    return ("Open-loop sensor-noise floor of e_F (the stage held after the initialisation, no controller; max "
+            "|y - mean| over two 100 Hz periods, mean over the windows): "
+            + ", ".join(f"{v:.2f} nm at {fs // 1000} kHz" for fs, v in run.noise_floor_nm.items()) + ".")
+
+
+def closed_floor_line(run: BenchRun) -> str | None:
+    """The closed-loop floors of the rows that measured one (e_F of the hold / mean over windows)."""
+    got = [(rr, rr.extra.get("closed_floor"), rr.extra.get("closed_floor_error")) for rr in run.results
+           if rr.row.closed_floor]
+    if not got:
+        return None
+    parts = []
+    for rr, fl, err in got:
+        what = f"failed ({err[:60]})" if fl is None else f"{fl.e_F_nm:.2f} / {fl.window_mean_nm:.2f} nm"
+        parts.append(f"{rr.row.controller}: {what}")
+    return ("Closed-loop floor of e_F (the row's controller, fresh, from the same initialised state at the same rate, "
+            "holding the sine's start point: nothing to track; e_F of the hold over the row's last two periods / "
+            "max |e| over two periods, mean over the windows after the first 10 periods), "
+            + f"{got[0][0].row.case}: " + "; ".join(parts) + ".")
+
+
+def floor_note(run: BenchRun) -> str | None:
+    """The twin-tuned harmonic row's e_F against both floors."""
+    fs = 10_000
+    for rr in run.results:
+        fl = rr.extra.get("closed_floor")
+        if rr.row.closed_floor and "twin-tuned" in rr.row.controller and fl is not None and rr.measured is not None:
+            ef = rr.measured.e_F_nm
+            open_v = run.noise_floor_nm.get(fs)
+            vs_open = f"{ef / open_v:.2f}× the open-loop floor ({open_v:.2f} nm), " if open_v else ""
+            return (f"- Noise floors: the twin-tuned harmonic row's e_F {ef:.2f} nm is {vs_open}"
+                    f"{ef / fl.e_F_nm:.2f}× the e_F of its own controller holding still ({fl.e_F_nm:.2f} nm) and "
+                    f"{ef / fl.window_mean_nm:.2f}× that hold's mean over windows ({fl.window_mean_nm:.2f} nm). No "
+                    "feedback loop's measured error is quieter than the open-loop floor (Bode's sensitivity "
+                    "integral: the sensor noise reaches e as S·n with mean |S|² ≥ 1); the closed-loop floor is "
+                    "what this controller reaches with nothing to track (docs/control.md, \"Noise floors\"). "
+                    "e_F is one window's max of mostly noise: it scatters by about ±1 nm from seed to seed "
+                    "(scripts/noise_floor_study.py).")
+    return None
+
+
+def floor_lines(run: BenchRun) -> list[str]:
+    """The lines under the table: the open-loop floor, then the closed-loop floors."""
+    out = [open_floor_line(run)]
+    c = closed_floor_line(run)
+    if c:
+        out += ["", c]
+    return out
 
 
 def _cost_note(run: BenchRun) -> str:
@@ -709,9 +814,7 @@ def markdown(run: BenchRun) -> str:
     ]
     for r in table_rows(run):
         lines.append("| " + " | ".join(c.replace("|", "/") for c in r) + " |")
-    lines += ["", "Sensor-noise floor of e_F (stage held after the initialisation, max |y - mean| over two "
-                  "100 Hz periods, mean over windows): "
-              + ", ".join(f"{v:.2f} nm at {fs // 1000} kHz" for fs, v in run.noise_floor_nm.items()) + "."]
+    lines += [""] + floor_lines(run)
     if run.model is not None:
         p = run.model
         lines += ["", f"Identified Dahl model of the twin: k = {p.k:.4g} µm/V, σ = {p.sigma:.4g} 1/µm, "
@@ -728,9 +831,7 @@ def markdown(run: BenchRun) -> str:
               "k_u (§3.3.1), with θ̂4(0) at rest where the stage starts: the configuration a tracking run "
               "loads. The 'twin-tuned' harmonic row (k 3500, harmonics 1..9, each adapted on its basis turned "
               "by the identified phase ψ_n of the path from v to e) is explained in docs/control.md.",
-              "- Sensor-noise floor vs e_F: the floor is the mean over windows of the largest deviation; e_F "
-              "is one window's, so a row at the floor scatters about it by a few tenths of a nm from seed to "
-              "seed.",
+              *([n] if (n := floor_note(run)) else []),
               "- PID at 10 kHz has no notch: the 5.6 kHz resonance is above the Nyquist frequency.",
               _cost_note(run),
               "- Table 3.3's MSE figures are as the thesis prints them (µm²): Bashash & Jalili's are about "

@@ -73,14 +73,65 @@ def tracking_metrics_pair(t_s: ArrayLike, y_meas_um: ArrayLike, y_true_um: Array
     return out
 
 
-def noise_floor_nm(y_um: ArrayLike, rate_hz: float, window_s: float) -> float:
-    """The sensor-noise floor of e_F (nm) from a record of the stage held still: max |y - mean y|
-    over consecutive windows of ``window_s`` (e_F's two periods), each window's own mean removed
-    (creep drift is slow), averaged over the windows."""
-    y = np.asarray(y_um, dtype=float)
+def window_max_um(x_um: ArrayLike, rate_hz: float, window_s: float, remove_mean: bool) -> np.ndarray:
+    """max |x| (µm) over each consecutive window of ``window_s`` (e_F's two periods) of a record,
+    each window's own mean removed first with ``remove_mean``; a last, partial window is dropped."""
+    x = np.asarray(x_um, dtype=float)
     n = int(round(window_s * rate_hz))
-    if n < 2 or y.size < n:
-        raise ValueError(f"noise_floor_nm: need at least one window of {n} >= 2 samples, got {y.size}")
-    w = y[: (y.size // n) * n].reshape(-1, n)
-    w = w - w.mean(axis=1, keepdims=True)
-    return float(np.mean(np.max(np.abs(w), axis=1)) * 1e3)
+    if n < 2 or x.size < n:
+        raise ValueError(f"window_max_um: need at least one window of {n} >= 2 samples, got {x.size}")
+    w = x[: (x.size // n) * n].reshape(-1, n)
+    if remove_mean:
+        w = w - w.mean(axis=1, keepdims=True)
+    return np.max(np.abs(w), axis=1)
+
+
+def noise_floor_nm(y_um: ArrayLike, rate_hz: float, window_s: float) -> float:
+    """The open-loop sensor-noise floor of e_F (nm) from a record of the stage held still: max
+    |y - mean y| over consecutive windows of ``window_s`` (e_F's two periods), each window's own mean
+    removed (creep drift is slow), averaged over the windows."""
+    return float(np.mean(window_max_um(y_um, rate_hz, window_s, remove_mean=True)) * 1e3)
+
+
+@dataclass(frozen=True)
+class ClosedLoopFloor:
+    """The closed-loop floor of e_F: a controller holding a constant set point (nothing to track).
+
+    ``e_F_nm`` is e_F of the hold exactly as a tracking row's (max |e| over the last two periods of
+    a run of the row's length, e = y - y_d on the measured position); ``window_mean_nm`` (min, max)
+    the same max |e| over every two-period window after ``settle_s``, averaged over the windows
+    (the statistic of :func:`noise_floor_nm`, without removing each window's mean: e_F does not);
+    ``rms_nm`` the RMS of e over those windows."""
+
+    e_F_nm: float
+    window_mean_nm: float
+    window_min_nm: float
+    window_max_nm: float
+    windows: int
+    rms_nm: float
+
+    def as_dict(self) -> dict[str, float]:
+        return asdict(self)
+
+
+def closed_loop_floor(t_s: ArrayLike, y_um: ArrayLike, yd_um: ArrayLike, period_s: float, row_duration_s: float,
+                      settle_s: float) -> ClosedLoopFloor:
+    """:class:`ClosedLoopFloor` from a hold run's record (t, measured y, the constant y_d): e_F
+    through :func:`tracking_metrics` on the first ``row_duration_s`` (the tracking row's run), the
+    window statistic over the two-period windows from ``settle_s`` to the end."""
+    t = np.asarray(t_s, dtype=float)
+    y = np.asarray(y_um, dtype=float)
+    yd = np.asarray(yd_um, dtype=float)
+    if not (t.shape == y.shape == yd.shape) or t.ndim != 1 or t.size < 2:
+        raise DataError(f"closed_loop_floor: t, y, y_d must be 1-D of one length >= 2, got {t.shape}, {y.shape}, "
+                        f"{yd.shape}")
+    dt = float(t[1] - t[0])
+    n_row = int(round(row_duration_s / dt))
+    if n_row > t.size:
+        raise DataError(f"closed_loop_floor: the hold ({t.size} samples) is shorter than the row ({n_row})")
+    ef = tracking_metrics(t[:n_row], y[:n_row], yd[:n_row], period_s).e_F_nm
+    e = (y - yd)[int(round(settle_s / dt)):]
+    w = window_max_um(e, 1.0 / dt, 2.0 * period_s, remove_mean=False) * 1e3
+    n = w.size * int(round(2.0 * period_s / dt))
+    return ClosedLoopFloor(ef, float(np.mean(w)), float(np.min(w)), float(np.max(w)), int(w.size),
+                           float(np.sqrt(np.mean(e[:n] ** 2)) * 1e3))

@@ -9,6 +9,7 @@ and step through the arrays in the control loop.
 - :func:`table_3_2`: the six profiles of Table 3.2 (:class:`MultiCosine`).
 - :class:`PseudoTriangle`: §4.5.2 - constant velocity for a fraction of the period (0.8),
   turnarounds at constant acceleration.
+- :class:`Hold`: a constant set point (the closed-loop noise floor's "nothing to track").
 - :class:`Square` / :class:`Steps`: set-points whose jumps are shaped by the critically
   damped second-order response of eq. 3.24 (ζ = 1, ωn = 2π·100 rad/s by default), so
   that ẏ and ÿ exist; this is the "response of a second order transfer function" the
@@ -214,6 +215,25 @@ class Steps(Trajectory):
             yd += d * sd
             ydd += d * sdd
         return y, yd, ydd
+
+
+class Hold(Trajectory):
+    """y = ``level_um`` at rest (ẏ = ÿ = 0): a constant set point, nothing to track.
+
+    ``period_s`` is the period of the trajectory it stands in for, so that a run of n periods and
+    e_F's window (the last two periods) are those of that trajectory: the closed-loop noise floor
+    (``piezo_hil.bench``) holds with the controller of a sine row for as long as the row runs."""
+
+    def __init__(self, level_um: float = 0.0, period_s: float | None = None) -> None:
+        if period_s is not None and not period_s > 0.0:
+            raise ConfigError(f"Hold: period_s={period_s} must be > 0 (or None)")
+        self.level = float(level_um)
+        self.period_s = None if period_s is None else float(period_s)
+        self.name = f"hold {self.level:g} um"
+
+    def evaluate(self, t_s: Arr) -> tuple[Arr, Arr, Arr]:
+        t = np.asarray(t_s, dtype=float)
+        return np.full_like(t, self.level), np.zeros_like(t), np.zeros_like(t)
 
 
 class Square(Trajectory):

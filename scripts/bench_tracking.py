@@ -17,7 +17,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from piezo_hil.bench import BenchOptions, format_table, markdown, run_bench
+from piezo_hil.bench import BenchOptions, floor_lines, floor_note, format_table, markdown, run_bench
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -32,8 +32,12 @@ def main(argv: list[str] | None = None) -> int:
                         rows=tuple(s.strip() for s in a.rows.split(",") if s.strip()))
     run = run_bench(opts, progress=lambda name, i, n: print(f"[{i}/{n - 1}] {name}", file=sys.stderr, flush=True))
     print(format_table(run))
-    print("sensor-noise floor of e_F: " + ", ".join(f"{v:.2f} nm at {fs // 1000} kHz"
-                                                    for fs, v in run.noise_floor_nm.items()))
+    for line in floor_lines(run):
+        if line:
+            print(line)
+    note = floor_note(run)
+    if note:
+        print(note)
     print(f"whole run: {run.wall_s:.0f} s wall")
     if a.out:
         Path(a.out).write_text(markdown(run), encoding="utf-8")
