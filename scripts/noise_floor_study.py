@@ -45,7 +45,34 @@ FS = 10_000
 PERIOD_S = 0.01
 
 
+def _tuned(name: str, **changes: Any) -> B.Row:
+    from dataclasses import replace
+    return B.Row(B.T452, name, B.arc_time_twin(100.0, replace(B.TWIN_HARMONICS, **changes)), B.Sine(2.4, 100.0), FS,
+                 closed_floor=True)
+
+
+def sweep_rows() -> list[B.Row]:
+    """Variants of the twin-tuned row (``HarmonicTuning``): what adds noise while tracking."""
+    g = B.TWIN_HARMONICS.gamma_theta
+    out = [_tuned("bench default")]
+    for name, gt in (("Γ1 0", (0.0,) + g[1:]), ("Γ1 1", (1.0,) + g[1:]), ("Γ1 2", (2.0,) + g[1:]),
+                     ("Γ1..3 0", (0.0, 0.0, 0.0, g[3])), ("Γ2,3 2e5", (g[0], 2e5, 2e5, g[3])),
+                     ("γ4 1e6", g[:3] + (1e6,)), ("Γ1..3 ½", (2.0, 2e5, 2e5, g[3]))):
+        out.append(_tuned(name, gamma_theta=gt))
+    for gh in (1e5, 3e5, 5e5):
+        out.append(_tuned(f"Γh {gh:.0e}", gamma_harmonic=gh))
+    for gh in (3e5, 5e5):
+        out.append(_tuned(f"Γ1 0, Γh {gh:.0e}", gamma_theta=(0.0,) + g[1:], gamma_harmonic=gh))
+    for k in (3000.0, 4000.0):
+        out.append(_tuned(f"k {k:g}", k=k))
+    out.append(_tuned("1..7", harmonics=tuple(range(1, 8))))
+    out.append(_tuned("1..11", harmonics=tuple(range(1, 12))))
+    return out
+
+
 def _rows(which: str) -> list[B.Row]:
+    if which == "sweep":
+        return sweep_rows()
     rows = [r for r in B.all_rows() if r.case == B.T452 and r.closed_floor]
     if which == "twin":
         rows = [r for r in rows if "twin-tuned" in r.controller]
@@ -184,8 +211,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seeds", default="1-8", help="e.g. 1-8 or 1,3,5")
     ap.add_argument("--init", choices=("thesis", "quick"), default="thesis")
     ap.add_argument("--periods", type=float, default=20.0)
-    ap.add_argument("--rows", choices=("twin", "all"), default="twin",
-                    help="twin: the twin-tuned harmonic row; all: every §4.5.2 sine ARC row with a closed-loop floor")
+    ap.add_argument("--rows", choices=("twin", "all", "sweep"), default="twin",
+                    help="twin: the twin-tuned harmonic row; all: every §4.5.2 sine ARC row with a closed-loop floor; "
+                         "sweep: variants of the twin-tuned row's settings (sweep_rows)")
     ap.add_argument("--jobs", type=int, default=2, help="worker processes for part 3")
     ap.add_argument("--no-model", action="store_true", help="skip parts 1 and 2")
     a = ap.parse_args(argv)
