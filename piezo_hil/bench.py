@@ -46,7 +46,7 @@ from piezo_hil.control.harmonic import arc_displacement_harmonics, arc_time_harm
 from piezo_hil.control.pid import PID, PIDConfig
 from piezo_hil.control.smc import SlidingModeFF, SMCConfig
 from piezo_hil.hal import BridgeConfig, open_bridge
-from piezo_hil.metrics import ClosedLoopFloor, TrackingMetrics
+from piezo_hil.metrics import NoiseFloor, TrackingMetrics
 from piezo_hil.models.dahl import DahlModel, DahlParams
 from piezo_hil.procedures.initialise import InitConfig
 from piezo_hil.procedures.track import StartConfig, full_loop_initialise, track
@@ -595,7 +595,7 @@ CLOSED_FLOOR_SETTLE_PERIODS = 10.0
 
 
 def closed_loop_floor(make: Callable[[RowContext], Any], ctx: RowContext, bridge: Any, traj: Trajectory,
-                      periods: float, keep: dict[str, Any] | None = None) -> ClosedLoopFloor:
+                      periods: float, keep: dict[str, Any] | None = None) -> NoiseFloor:
     """The closed-loop noise floor of a row: a fresh controller ``make(ctx)`` on ``bridge`` as it is
     (the row's initialised state, held at ``ctx.start_v``; pass a copy to keep it; closed at the end),
     at the row's rate, holding where the row starts (a :class:`Hold` of the row's period, anchored at
@@ -618,6 +618,38 @@ def closed_loop_floor(make: Callable[[RowContext], Any], ctx: RowContext, bridge
         keep["result"] = res
     return floor_of(res.t_s, res.y_um, res.yd_um, traj.period_s, periods * traj.period_s,
                     min(CLOSED_FLOOR_SETTLE_PERIODS, periods / 2.0) * traj.period_s)
+
+
+# The twin seed of the partner run that differs from the bench's only in its sensor noise.
+NOISE_PARTNER_SEED_OFFSET = 1000
+
+
+def partner_bridge(opts: BenchOptions, rate_hz: int, start_v: float) -> Any:
+    """The initialised bridge of :func:`initialised_bridge` on a twin whose seed differs by
+    ``NOISE_PARTNER_SEED_OFFSET``: the initialisation is open loop and only the sensor noise depends on
+    the seed, so the stage is in exactly the same state; only the draw of the noise differs."""
+    from dataclasses import replace
+    return initialised_bridge(replace(opts, seed=opts.seed + NOISE_PARTNER_SEED_OFFSET), rate_hz, start_v)
+
+
+def tracking_noise(make: Callable[[RowContext], Any], ctx: RowContext, bridge: Any, traj: Trajectory, periods: float,
+                   anchor_offset_um: float, res_a: Any) -> NoiseFloor:
+    """The noise the loop leaves while tracking: the row run again on ``bridge`` (the row's state
+    with another draw of the noise, :func:`partner_bridge`; closed at the end) with a fresh
+    controller from the same ``ctx``; ``piezo_hil.metrics.tracking_noise_floor`` of its error and
+    the row's (``res_a``) over the last 10 periods."""
+    from piezo_hil.metrics import tracking_noise_floor
+
+    if traj.period_s is None:
+        raise ValueError(f"tracking_noise: {traj.name} has no period")
+    b = bridge
+    try:
+        res_b = track(b, make(ctx), traj, rate_hz=ctx.rate_hz, periods=periods, initialise=None, start=None,
+                      held_v=ctx.start_v, anchor_offset_um=anchor_offset_um, bridge_opts=BENCH_BRIDGE)
+    finally:
+        b.close()
+    return tracking_noise_floor(res_a.y_um - res_a.yd_um, res_b.y_um - res_b.yd_um, ctx.rate_hz, traj.period_s,
+                                min(10, int(periods)))
 
 
 @dataclass
@@ -645,6 +677,7 @@ def run_bench(opts: BenchOptions = BenchOptions(), rows: list[Row] | None = None
     if any(r.needs_dynamics for r in rows):
         ctx.step_fit()
     out: list[RowResult] = []
+    partners: dict[tuple[int, float], Any] = {}      # the noise partners of the closed_floor rows' bridges
     try:
         for i, r in enumerate(rows):
             if should_stop is not None and should_stop():
@@ -667,9 +700,15 @@ def run_bench(opts: BenchOptions = BenchOptions(), rows: list[Row] | None = None
                 rr.extra["result"] = res if opts.keep_results else None
                 rr.cost_us = controller_cost_us(r.make, rc, res, r.rate_hz, opts.cost_ticks)
                 if r.closed_floor:
+                    per = r.periods or opts.periods
                     try:
                         rr.extra["closed_floor"] = closed_loop_floor(
-                            r.make, rc, copy.deepcopy(ctx.held(r.rate_hz, r.start_v)), r.traj, r.periods or opts.periods)
+                            r.make, rc, copy.deepcopy(ctx.held(r.rate_hz, r.start_v)), r.traj, per)
+                        key = (r.rate_hz, r.start_v)
+                        if key not in partners:
+                            partners[key] = partner_bridge(opts, *key)
+                        rr.extra["tracking_noise"] = tracking_noise(r.make, rc, copy.deepcopy(partners[key]), r.traj,
+                                                                    per, r.anchor_offset_um, res)
                     except Exception as exc:  # noqa: BLE001 - the row's own figures stand
                         rr.extra["closed_floor_error"] = f"{type(exc).__name__}: {exc}"
             except Exception as exc:  # noqa: BLE001 - a failing row is reported, the others still run
@@ -683,6 +722,8 @@ def run_bench(opts: BenchOptions = BenchOptions(), rows: list[Row] | None = None
             floors[fs] = noise_floor_nm(copy.deepcopy(ctx.held(*key)), fs, key[1])
     finally:
         ctx.close()
+        for b in partners.values():
+            b.close()
     return BenchRun(opts, out, floors, ctx.params, time.perf_counter() - t_start, ctx)
 
 
@@ -715,12 +756,17 @@ def closed_floor_line(run: BenchRun) -> str | None:
         return None
     parts = []
     for rr, fl, err in got:
-        what = f"failed ({err[:60]})" if fl is None else f"{fl.e_F_nm:.2f} / {fl.window_mean_nm:.2f} nm"
+        tn = rr.extra.get("tracking_noise")
+        what = (f"failed ({err[:60]})" if fl is None else f"{fl.e_F_nm:.2f} / {fl.window_mean_nm:.2f}"
+                + (f" / {tn.window_mean_nm:.2f} nm" if tn is not None else " / – nm"))
         parts.append(f"{rr.row.controller}: {what}")
-    return ("Closed-loop floor of e_F (the row's controller, fresh, from the same initialised state at the same rate, "
-            "holding the sine's start point: nothing to track; e_F of the hold over the row's last two periods / "
-            "max |e| over two periods, mean over the windows after the first 10 periods), "
-            + f"{got[0][0].row.case}: " + "; ".join(parts) + ".")
+    return ("Closed-loop floors of e_F, "
+            + f"{got[0][0].row.case} (e_F of the hold / its mean over windows / the noise while tracking, mean over "
+            "windows). Hold: the row's controller, fresh, from the same initialised state at the same rate, holding "
+            "the sine's start point (nothing to track); e_F over the row's last two periods, and max |e| over two "
+            "periods, mean over the windows after the first 10. Noise while tracking: the row run again from the "
+            "same twin state with another draw of the sensor noise, (e_a - e_b)/√2 over the last 10 periods, "
+            "max |·| over two periods, mean over the windows. " + "; ".join(parts) + ".")
 
 
 def floor_note(run: BenchRun) -> str | None:
@@ -732,12 +778,20 @@ def floor_note(run: BenchRun) -> str | None:
             ef = rr.measured.e_F_nm
             open_v = run.noise_floor_nm.get(fs)
             vs_open = f"{ef / open_v:.2f}× the open-loop floor ({open_v:.2f} nm), " if open_v else ""
+            tn = rr.extra.get("tracking_noise")
+            vs_tn = ""
+            if tn is not None:
+                left = ("what is left is the noise" if ef <= 1.05 * tn.window_mean_nm
+                        else f"{ef - tn.window_mean_nm:.2f} nm above it")
+                vs_tn = (f", and {ef / tn.window_mean_nm:.2f}× the noise its loop leaves while tracking "
+                         f"({tn.window_mean_nm:.2f} nm: {left})")
             return (f"- Noise floors: the twin-tuned harmonic row's e_F {ef:.2f} nm is {vs_open}"
-                    f"{ef / fl.e_F_nm:.2f}× the e_F of its own controller holding still ({fl.e_F_nm:.2f} nm) and "
-                    f"{ef / fl.window_mean_nm:.2f}× that hold's mean over windows ({fl.window_mean_nm:.2f} nm). No "
+                    f"{ef / fl.e_F_nm:.2f}× the e_F of its own controller holding still ({fl.e_F_nm:.2f} nm), "
+                    f"{ef / fl.window_mean_nm:.2f}× that hold's mean over windows ({fl.window_mean_nm:.2f} nm){vs_tn}. No "
                     "feedback loop's measured error is quieter than the open-loop floor (Bode's sensitivity "
-                    "integral: the sensor noise reaches e as S·n with mean |S|² ≥ 1); the closed-loop floor is "
-                    "what this controller reaches with nothing to track (docs/control.md, \"Noise floors\"). "
+                    "integral: the sensor noise reaches e as S·n with mean |S|² ≥ 1); the closed-loop floors are "
+                    "what this controller reaches with nothing to track, and the part of its error that is noise "
+                    "while it tracks (docs/control.md, \"Noise floors\"). "
                     "e_F is one window's max of mostly noise: it scatters by about ±1 nm from seed to seed "
                     "(scripts/noise_floor_study.py).")
     return None

@@ -94,14 +94,11 @@ def noise_floor_nm(y_um: ArrayLike, rate_hz: float, window_s: float) -> float:
 
 
 @dataclass(frozen=True)
-class ClosedLoopFloor:
-    """The closed-loop floor of e_F: a controller holding a constant set point (nothing to track).
-
-    ``e_F_nm`` is e_F of the hold exactly as a tracking row's (max |e| over the last two periods of
-    a run of the row's length, e = y - y_d on the measured position); ``window_mean_nm`` (min, max)
-    the same max |e| over every two-period window after ``settle_s``, averaged over the windows
-    (the statistic of :func:`noise_floor_nm`, without removing each window's mean: e_F does not);
-    ``rms_nm`` the RMS of e over those windows."""
+class NoiseFloor:
+    """A noise floor of e_F from a record of (noise) error: ``e_F_nm`` its max |·| over the last two
+    periods (e_F's window), ``window_mean_nm`` (min, max) the max |·| over every two-period window
+    taken, averaged over the ``windows`` (the statistic of :func:`noise_floor_nm`, without removing
+    each window's mean: e_F does not), ``rms_nm`` the RMS over those windows."""
 
     e_F_nm: float
     window_mean_nm: float
@@ -115,10 +112,11 @@ class ClosedLoopFloor:
 
 
 def closed_loop_floor(t_s: ArrayLike, y_um: ArrayLike, yd_um: ArrayLike, period_s: float, row_duration_s: float,
-                      settle_s: float) -> ClosedLoopFloor:
-    """:class:`ClosedLoopFloor` from a hold run's record (t, measured y, the constant y_d): e_F
-    through :func:`tracking_metrics` on the first ``row_duration_s`` (the tracking row's run), the
-    window statistic over the two-period windows from ``settle_s`` to the end."""
+                      settle_s: float) -> NoiseFloor:
+    """The closed-loop floor of e_F from a hold run's record (t, measured y, the constant y_d: a
+    controller with nothing to track): e_F exactly as a tracking row's, through
+    :func:`tracking_metrics` on the first ``row_duration_s`` (the row's run, e = y - y_d on the
+    measured position); the window statistic over the two-period windows from ``settle_s`` on."""
     t = np.asarray(t_s, dtype=float)
     y = np.asarray(y_um, dtype=float)
     yd = np.asarray(yd_um, dtype=float)
@@ -133,5 +131,25 @@ def closed_loop_floor(t_s: ArrayLike, y_um: ArrayLike, yd_um: ArrayLike, period_
     e = (y - yd)[int(round(settle_s / dt)):]
     w = window_max_um(e, 1.0 / dt, 2.0 * period_s, remove_mean=False) * 1e3
     n = w.size * int(round(2.0 * period_s / dt))
-    return ClosedLoopFloor(ef, float(np.mean(w)), float(np.min(w)), float(np.max(w)), int(w.size),
-                           float(np.sqrt(np.mean(e[:n] ** 2)) * 1e3))
+    return NoiseFloor(ef, float(np.mean(w)), float(np.min(w)), float(np.max(w)), int(w.size),
+                      float(np.sqrt(np.mean(e[:n] ** 2)) * 1e3))
+
+
+def tracking_noise_floor(e_a_um: ArrayLike, e_b_um: ArrayLike, rate_hz: float, period_s: float,
+                         last_periods: int = 10) -> NoiseFloor:
+    """The noise part of a tracking error, from two runs that differ only in the draw of the sensor
+    noise (same plant state, same controller, same reference): d = (e_a - e_b)/√2 over the last
+    ``last_periods`` periods holds the noise the loop leaves (S·n, of the same statistics as in
+    either run) and none of the periodic residual, which the two share. e_F and the window
+    statistic of d, as for the other floors."""
+    a = np.asarray(e_a_um, dtype=float)
+    b = np.asarray(e_b_um, dtype=float)
+    n = int(round(last_periods * period_s * rate_hz))
+    if a.shape != b.shape or a.ndim != 1 or a.size < n or last_periods < 2:
+        raise DataError(f"tracking_noise_floor: two 1-D errors of one length ≥ {last_periods} periods "
+                        f"({n} samples, at least 2 periods) needed, got {a.shape} and {b.shape}")
+    d = (a - b)[-n:] / np.sqrt(2.0)
+    w = window_max_um(d, rate_hz, 2.0 * period_s, remove_mean=False) * 1e3
+    m = int(round(2.0 * period_s * rate_hz))
+    return NoiseFloor(float(np.max(np.abs(d[-m:])) * 1e3), float(np.mean(w)), float(np.min(w)), float(np.max(w)),
+                      int(w.size), float(np.sqrt(np.mean(d[: w.size * m] ** 2)) * 1e3))

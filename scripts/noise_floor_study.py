@@ -21,7 +21,11 @@ Three parts:
    open-loop floor (``bench.noise_floor_nm``); the closed-loop floor (``bench.closed_loop_floor``:
    the row's controller holding the sine's start point; e_F of the hold and its mean over windows);
    the RMS of the open-loop noise, of the hold's error and of the row's aperiodic error (the last 10
-   periods minus their mean period). Then mean, min and max over the seeds.
+   periods minus their mean period); and the noise the loop leaves *while tracking*: the row run
+   again from the same twin state (the initialisation is open loop, so the state does not depend on
+   the noise) with the same controller but another draw of the noise (``bench.partner_bridge``, twin
+   seed + 1000), and d = (e_a - e_b)/√2 (``bench.tracking_noise``), which holds the noise's part of e
+   and none of the periodic residual. Then mean, min and max over the seeds.
 """
 
 from __future__ import annotations
@@ -96,8 +100,10 @@ def one_seed(seed: int, init: str, periods: float, which: str) -> dict[str, Any]
     opts = _opts(seed, init, periods)
     ctx = B.BenchContext(opts, B.identify_model(opts))
     out: dict[str, Any] = {"seed": seed, "rows": {}}
+    partner = None
     try:
         held = ctx.held(FS, 0.0)
+        partner = B.partner_bridge(opts, FS, 0.0)      # the same state, another draw of the noise
         y = B.held_record_um(copy.deepcopy(held), FS, 0.0)
         out["open_floor_nm"] = B.noise_floor_nm(copy.deepcopy(held), FS, 0.0)
         out["open_rms_nm"] = float(np.sqrt(np.mean((y.reshape(-1, 200) - y.reshape(-1, 200).mean(axis=1, keepdims=True))
@@ -110,12 +116,16 @@ def one_seed(seed: int, init: str, periods: float, which: str) -> dict[str, Any]
                               held_v=r.start_v, bridge_opts=B.BENCH_BRIDGE)
             finally:
                 b.close()
+            tn = B.tracking_noise(r.make, rc, copy.deepcopy(partner), r.traj, periods, r.anchor_offset_um, res)
             m = res.metrics["measured"]
             fl = B.closed_loop_floor(r.make, rc, copy.deepcopy(held), r.traj, periods)
             out["rows"][r.controller] = {"e_M": m.e_M_nm, "L2": m.L2_nm, "e_F": m.e_F_nm,
-                                         "aperiodic_rms": _aperiodic_rms_nm(res), "floor": fl.as_dict()}
+                                         "aperiodic_rms": _aperiodic_rms_nm(res), "floor": fl.as_dict(),
+                                         "noise_only": tn.as_dict()}
     finally:
         ctx.close()
+        if partner is not None:
+            partner.close()
     out["wall_s"] = time.perf_counter() - t0
     return out
 
@@ -247,6 +257,11 @@ def main(argv: list[str] | None = None) -> int:
         print(f"     row:   e_M {_stats([x['e_M'] for x in rows])}  L2 {_stats([x['L2'] for x in rows])}  "
               f"e_F {_stats(ef)}  aperiodic RMS {_stats([x['aperiodic_rms'] for x in rows])}")
         print(f"     hold:  e_F {_stats(fl_ef)}  mean over windows {_stats(fl_w)}  RMS {_stats([x['floor']['rms_nm'] for x in rows])}")
+        no_w = [x["noise_only"]["window_mean_nm"] for x in rows]
+        print(f"     tracking, noise only ((e_a - e_b)/√2 of two draws of the noise, last 10 periods): e_F "
+              f"{_stats([x['noise_only']['e_F_nm'] for x in rows])}  mean over windows {_stats(no_w)}  "
+              f"RMS {_stats([x['noise_only']['rms_nm'] for x in rows])}")
+        print(f"     row e_F / tracking noise-only window mean {np.mean(ef) / np.mean(no_w):.3f}")
         print(f"     row e_F / open-loop floor {np.mean(ef) / np.mean(opn):.3f}; / hold e_F {np.mean(ef) / np.mean(fl_ef):.3f}; "
               f"/ hold mean over windows {np.mean(ef) / np.mean(fl_w):.3f}; hold window mean / open-loop floor "
               f"{np.mean(fl_w) / np.mean(opn):.3f}; seeds with row e_F ≤ 4.6: {sum(e <= 4.6 for e in ef)}/{len(ef)}; "

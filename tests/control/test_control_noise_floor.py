@@ -151,3 +151,53 @@ def test_held_arc_on_the_step_fit_plant_amplifies_white_noise_as_the_linearised_
     want = noise_gain(_sensitivity(ctrl, psi, f, x1=y_off))
     assert got == pytest.approx(want, rel=0.04), (got, want)
     assert got > 1.05
+
+
+def test_tracking_noise_floor_keeps_the_noise_and_drops_what_two_runs_share() -> None:
+    from piezo_hil.metrics import tracking_noise_floor
+
+    n_per = 100
+    t = np.arange(20 * n_per) / FS
+    periodic = 0.02 * np.sin(2 * np.pi * 100.0 * t) + 0.005 * np.cos(2 * np.pi * 700.0 * t)   # 20 + 5 nm
+    rng = np.random.default_rng(11)
+    na, nb = rng.standard_normal((2, t.size)) * 1.2e-3
+    fl = tracking_noise_floor(periodic + na, periodic + nb, FS, 0.01, last_periods=10)
+    d = (na - nb)[-10 * n_per:] / math.sqrt(2.0)
+    assert fl.windows == 5
+    assert fl.rms_nm == pytest.approx(float(np.sqrt(np.mean(d * d))) * 1e3)
+    assert fl.e_F_nm == pytest.approx(float(np.max(np.abs(d[-2 * n_per:]))) * 1e3)
+    assert 1.0 < fl.rms_nm < 1.4 and fl.window_max_nm < 6.0         # the 25 nm residual is gone
+    with pytest.raises(DataError, match="periods"):
+        tracking_noise_floor(na[:500], nb[:500], FS, 0.01, last_periods=10)
+
+
+def test_partner_twin_has_the_same_state_and_another_noise_and_its_rerun_isolates_the_noise() -> None:
+    from piezo_hil.hal import BridgeConfig
+
+    opts = bench.BenchOptions(init_rate_v_per_s=10.0, hold_s=0.5, seed=2)
+    a, b = bench.initialised_bridge(opts, FS, 0.0), bench.partner_bridge(opts, FS, 0.0)
+    try:
+        recs = []
+        for br in (copy.deepcopy(a), copy.deepcopy(b)):
+            br.configure(BridgeConfig(sample_rate_hz=FS, safe_v=0.0, **bench.BENCH_BRIDGE))
+            br.arm()
+            recs.append(br.stream(np.linspace(0.0, 0.5, 500)))
+            br.disarm()
+            br.close()
+        assert np.array_equal(recs[0].true_um, recs[1].true_um)                   # the same stage state
+        assert 1.3 < np.std(recs[0].y_um - recs[1].y_um) * 1e3 < 2.1              # √2 σ of independent noise
+        # the ARC alone leaves a periodic residual (e_F ≫ noise); the rerun with the other noise keeps
+        # only the noise of it
+        make = lambda _c: ARC(ARCConfig.thesis_ch3().with_(k=3500.0, theta0=(1.0, 420.0, 500.0, 0.0),  # noqa: E731
+                                                          theta4_at_rest=True))
+        sine = Sine(2.4, 100.0)
+        res = bench.track(copy.deepcopy(a), make(_Ctx()), sine, rate_hz=FS, periods=10, initialise=None, start=None,
+                          held_v=0.0, bridge_opts=bench.BENCH_BRIDGE)
+        tn = bench.tracking_noise(make, _Ctx(), copy.deepcopy(b), sine, 10, 0.0, res)
+        assert tn.windows == 5
+        e_f = res.metrics["measured"].e_F_nm
+        assert e_f > 8.0 and tn.window_mean_nm < 0.6 * e_f, (e_f, tn)
+        assert 1.0 < tn.rms_nm < 2.5
+    finally:
+        a.close()
+        b.close()
