@@ -27,7 +27,10 @@ Two noise floors of e_F (docs/control.md, "Noise floors"):
   the row's, and the mean over windows. In a feedback loop the sensor noise n reaches the measured
   error as S·n; Bode's sensitivity integral makes the mean of |S|² at least 1, so no controller's
   measured error is quieter than the open-loop floor, and the closed-loop one is what a controller
-  can reach.
+  can reach;
+* the noise while tracking (``tracking_noise``, the same rows): the row run again from the same
+  state on a twin that differs only in its draw of the noise (``partner_bridge``), and
+  (e_a - e_b)/√2: the part of the row's error that is noise, none of its periodic residual.
 """
 
 from __future__ import annotations

@@ -96,8 +96,3 @@ def bode_mean_log(S: ArrayLike) -> float:
     with no open-loop pole outside the unit circle."""
     return float(np.mean(np.log(np.abs(np.asarray(S)))))
 
-
-def filtered_noise(S_rfft: ArrayLike, n: int, sigma: float, rng: np.random.Generator) -> NDArray[np.float64]:
-    """White Gaussian noise of ``sigma`` shaped by S (given on ``np.fft.rfftfreq(n)``), circularly."""
-    w = rng.standard_normal(n) * sigma
-    return np.fft.irfft(np.fft.rfft(w) * np.asarray(S_rfft), n)
