@@ -45,4 +45,11 @@ def bench_job(ctx: JobContext) -> dict[str, Any]:
         out["markdown"] = str(p)
     for fs, v in run.noise_floor_nm.items():
         out[f"noise_floor_{fs // 1000}kHz_nm"] = v
+    floors: dict[str, Any] = {}
+    for rr in run.results:
+        fl, tn = rr.extra.get("closed_floor"), rr.extra.get("tracking_noise")
+        if fl is not None:
+            floors[rr.name] = {"hold": fl.as_dict(), "tracking_noise": None if tn is None else tn.as_dict()}
+    if floors:
+        out["closed_loop_floors_nm"] = floors
     return out
