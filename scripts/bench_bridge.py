@@ -711,7 +711,9 @@ def main(argv: list[str] | None = None) -> int:
     servo = bench_servo_lockstep(seconds, raw, max(1, args.rounds)) if want_lock else {}
     if want_rt:
         bench_servo_realtime(seconds, args.rt_rate)
-    best = bench_servo_search(search_s, ("pty", "socket")) if want_rt and not args.no_search else {}
+    # in-process first: the same firmware and host loop with no link between them, the floor this
+    # machine's scheduling sets for any link
+    best = bench_servo_search(search_s, ("in-process", "pty", "socket")) if want_rt and not args.no_search else {}
     print("\nAGAINST THE GOALS (issue 3)")
     if "in-process" in OVERHEAD_US:
         overhead_us = OVERHEAD_US["in-process"]
@@ -723,6 +725,9 @@ def main(argv: list[str] | None = None) -> int:
             ratio = sfig.rate_hz / rfig.rate_hz
             print(f"  {name:6s} lockstep servo >= 50 % of raw: {100 * ratio:.0f} % "
                   f"({sfig.rate_hz:.0f}/s vs raw {rfig.rate_hz:.0f}/s; {'met' if ratio >= 0.5 else 'NOT met'})")
+    if "in-process" in best:
+        print(f"  (no link, in one process: {_rate_text(best.pop('in-process'), SERVO_LADDER_HZ)} with < 0.1 % misses "
+              "for the same firmware and host loop: what the machine allows before any link)")
     for name, rate in best.items():
         print(f"  {name:6s} real-time >= 2 kHz for {search_s:g} s with < 0.1 % misses: {_rate_text(rate, SERVO_LADDER_HZ)} "
               f"({'met' if rate >= 2000 else 'NOT met'})")
