@@ -113,6 +113,22 @@ def plant_linear_system(p: TwinParams) -> StateSpace:
     return cascade(relaxation_system(p.relaxation), mechanics_system(p.mechanics), sensor)
 
 
+def interval_mean_weight(decay: float) -> float:
+    """Weight w of a sample's start value in w·r[k] + (1 - w)·r[k+1], the linear section's input.
+
+    The hysteresis is evaluated at the sample instants, but its input, the amplifier output V(t),
+    moves within the sample: with u held, V(t) = G·u + (V[k] - G·u)·e^(-t/τ_a). Its mean over
+    the sample is exactly w·V[k] + (1 - w)·V[k+1] with a = e^(-dt/τ_a) (``decay``) and
+    w = ((1 - a)·τ_a/dt - a)/(1 - a) (1/2 for dt ≪ τ_a, τ_a/dt for dt ≫ τ_a). The twin drives
+    the linear section with the same blend of the hysteresis output at the two instants, so the
+    stage sees the sample's mean input instead of its end value, which ran about half a sample
+    ahead (docs/twin.md, "Discretisation")."""
+    if not 0.0 < decay < 1.0:
+        return 0.0  # an amplifier with no dynamics at this step: the end value is the mean
+    x = -math.log(decay)  # dt/τ_a
+    return ((1.0 - decay) / x - decay) / (1.0 - decay)
+
+
 class Twin:
     """The emulated bench. ``seed`` makes the run bit-for-bit repeatable."""
 
@@ -145,6 +161,7 @@ class Twin:
                                  h.v_min, h.v_max, v0=self.amplifier.v)
         self._set_discretisation()
         r0, d0 = self._split(self.preisach.y, self.amplifier.v)
+        self._r_prev, self._d_prev = r0, d0  # the linear section's inputs at the last sample instant
         self._xi = [complex(v) for v in self.modal.steady_state(np.array([r0, d0]))]
         self._unpack_modes()
         self._packed = True
@@ -181,6 +198,7 @@ class Twin:
     # --- helpers -----------------------------------------------------------------------
     def _set_discretisation(self) -> None:
         """Exact ZOH of the linear section at the present dt (modal coordinates kept)."""
+        self._w_start = interval_mean_weight(self.amplifier.decay)
         self.modal: ModalZoh = modal_zoh(plant_linear_system(self.params), self.dt_s)
         self._lam = [complex(v) for v in self.modal.lam]
         self._g_r = [complex(v) for v in self.modal.gain[:, 0]]
@@ -311,7 +329,10 @@ class Twin:
         u = dac.v_min + dac_code * dac.lsb_v
         self.last_u_v = u
         v = self.amplifier.step(u)
-        r, d = self._split(self.preisach.update(v), v)
+        r1, d1 = self._split(self.preisach.update(v), v)
+        w = self._w_start  # the sample's mean input (interval_mean_weight)
+        r, d = w * self._r_prev + (1.0 - w) * r1, w * self._d_prev + (1.0 - w) * d1
+        self._r_prev, self._d_prev = r1, d1
         # linear section, modal form: x <- λ x + γ_r r (+ γ_d d); sensed = Re Σ c x
         if d == 0.0:
             rx = [lam * x + g * r for lam, x, g in zip(self._r_lam, self._r_x, self._r_gr)]
@@ -393,7 +414,11 @@ class Twin:
             bad = lo if lo < 0 else hi
             raise ValueError(f"DAC code {bad} outside 0..{self.dac.code_max}")
         u = self.dac.v_min + codes.astype(np.float64) * self.dac.lsb_v
-        r_arr, d_full = self._front_end(u)
+        r1, d1 = self._front_end(u)
+        w = self._w_start  # each sample's mean input, as in step
+        r_arr = w * np.concatenate([[self._r_prev], r1[:-1]]) + (1.0 - w) * r1
+        d_full = w * np.concatenate([[self._d_prev], d1[:-1]]) + (1.0 - w) * d1
+        self._r_prev, self._d_prev = float(r1[-1]), float(d1[-1])
         d_arr = d_full if self._inst != 0.0 else None
         true_um = np.zeros(n_s)
         sensed = np.zeros(n_s)
