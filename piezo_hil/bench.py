@@ -254,17 +254,21 @@ def arc_time_scaled(freq_hz: float, harmonics: Sequence[int] = (1, 3, 5)) -> Cal
 
 @dataclass(frozen=True)
 class HarmonicTuning:
-    """Time-harmonic ARC settings tuned for the twin (scripts/harmonic_tuning_study.py, docs/control.md):
-    a lower k than §4.5.1's 8000 (a damped loop feeds less sensor noise back: e_F is mostly noise),
-    harmonics 1..9 (odd and even: the twin's loop is asymmetric; 7 and 9 lie at and above the
-    crossover), each adapted on the basis turned by ψ_n, the phase of the path from v to e at n·f
-    from the identified dynamics (``harmonic_adapt_phases``), so that every resonator converges
-    whatever its frequency; slower θ̂1..θ̂3 adaptation than the thesis's (4, 4e5, 4e5), Γ 2e5 for the harmonics,
-    amplitudes bounded at ±500 like the first pair of §4.5.1, θ̂(0) identified, θ̂4(0) at rest."""
+    """Time-harmonic ARC settings tuned for the twin (scripts/harmonic_tuning_study.py,
+    scripts/noise_floor_study.py --rows tune, docs/control.md): a lower k than §4.5.1's 8000 (a
+    damped loop feeds less sensor noise back: e_F is mostly noise), harmonics 1..9 (odd and even:
+    the twin's loop is asymmetric; 7 and 9 lie at and above the crossover), each adapted on the
+    basis turned by ψ_n, the phase of the path from v to e at n·f from the identified dynamics
+    (``harmonic_adapt_phases``), so that every resonator converges whatever its frequency; slower
+    θ̂1..θ̂3 adaptation than the thesis's (4, 4e5, 4e5), γ4 1.5e6 (the thesis's 2e6), Γ 2e5 for the
+    harmonics, amplitudes bounded at ±500 like the first pair of §4.5.1, θ̂(0) identified, θ̂4(0)
+    at rest."""
 
     harmonics: tuple[int, ...] = tuple(range(1, 10))
-    k: float = 3500.0
-    gamma_theta: tuple[float, float, float, float] = (4.0, 4e5, 4e5, 2e6)
+    # twin 2.1.0 (docs/control.md): k 3750 and γ4 1.5e6; on 2.0.0 k 3500 and γ4 2e6, which the extra loop lag at
+    # 10 kHz of 2.1.0 takes to L2 6.60 nm (the acceptance's 6.54 missed)
+    k: float = 3750.0
+    gamma_theta: tuple[float, float, float, float] = (4.0, 4e5, 4e5, 1.5e6)
     gamma_harmonic: float = 2e5
     amplitude_bound: float = 500.0
     eps: float = 1e10
@@ -329,10 +333,11 @@ def arc_time_plain(freq_hz: float, harmonics: Sequence[int], k: float, gamma: tu
 
 
 def arc_disp_twin(span_um: float, harmonics: Sequence[int], k: float,
-                  identified: bool = False) -> Callable[[RowContext], ARC]:
+                  identified: bool = False, gamma_h: float = 2e5) -> Callable[[RowContext], ARC]:
     """§4.6 with more displacement harmonics than the thesis's first one, at a lower k (the 9 µm
-    loop's steep mid-branch leaves §4.5.1's k = 8000 little margin); Γ as :func:`arc_disp`, θ̂4(0) at
-    rest; with ``identified``, θ̂1..θ̂3(0) from the identified step and k_u of the row's loop."""
+    loop's steep mid-branch leaves §4.5.1's k = 8000 little margin); Γ1..Γ4 as :func:`arc_disp`,
+    ``gamma_h`` for the amplitudes, θ̂4(0) at rest; with ``identified``, θ̂1..θ̂3(0) from the identified
+    step and k_u of the row's loop."""
     hs = tuple(harmonics)
 
     def make(c: RowContext) -> ARC:
@@ -340,7 +345,7 @@ def arc_disp_twin(span_um: float, harmonics: Sequence[int], k: float,
         base = ARCConfig.thesis_ch4(tuple(range(1, len(hs) + 1)))
         g = base.gamma
         cfg = _amplitudes_within(base, 500.0).with_(
-            k=k, gamma=(g[0] * s, g[1] * s, g[2] * s, g[3]) + (2e5,) * (2 * len(hs)), theta4_at_rest=True)
+            k=k, gamma=(g[0] * s, g[1] * s, g[2] * s, g[3]) + (gamma_h,) * (2 * len(hs)), theta4_at_rest=True)
         return arc_displacement_harmonics(2.0 * span_um, hs, c.identified(cfg) if identified else cfg)
     return make
 
@@ -453,8 +458,13 @@ _G9 = (8.0 * (2.4 / 9.0) ** 2, 8e5 * (2.4 / 9.0) ** 2, 8e5 * (2.4 / 9.0) ** 2, 2
 # :class:`HarmonicTuning` (ψ_n-turned adaptation) for the pseudo-triangle: its sharp turnarounds need odd
 # harmonics far above the crossover (to 19, 950 Hz), which ψ_n lets converge; the amplitudes adapt slower
 # (1e5) than the sine's. For the 9 µm sine: harmonics 1..5 (1..9 diverge there), Γ1..3 scaled to 9 µm.
-TRI_HARMONICS = HarmonicTuning(harmonics=tuple(range(1, 20, 2)), k=3500.0, gamma_harmonic=1e5)
+TRI_HARMONICS = HarmonicTuning(harmonics=tuple(range(1, 20, 2)), k=3500.0, gamma_theta=(4.0, 4e5, 4e5, 2e6),
+                               gamma_harmonic=1e5)
 D9_HARMONICS = HarmonicTuning(harmonics=(1, 2, 3, 4, 5), k=3500.0, gamma_theta=_G9, gamma_harmonic=3e5)
+# The 9 µm displacement-harmonic row (harmonics 1, 2, 3): k 6000 and amplitudes at Γ 1e5. On twin 2.1.0
+# (17 µs more loop lag at 10 kHz than 2.0.0) k 7000 rings at about 1 kHz and does not settle (e_F 1.2 µm);
+# 6000 is stable, and lower k only raises e_F (docs/control.md, the 9 µm section).
+D9_DISP = arc_disp_twin(9.0, (1, 2, 3), 6000.0, gamma_h=1e5)
 
 
 def all_rows() -> list[Row]:
@@ -486,7 +496,7 @@ def all_rows() -> list[Row]:
         Row(TRI, "ARC", arc_thesis, tri, 10_000),
         Row(D9, "ARC + displacement harmonic 1, thesis's settings", arc_disp(9.0), sine9, 10_000, (None, None, 23.0),
             start_v=-2.0, anchor_offset_um=1.5),
-        Row(D9, "ARC + displacement harmonics 1,2,3, twin-tuned", arc_disp_twin(9.0, (1, 2, 3), 7000.0), sine9,
+        Row(D9, "ARC + displacement harmonics 1,2,3, twin-tuned", D9_DISP, sine9,
             10_000, (None, None, 23.0), start_v=-2.0, anchor_offset_um=1.5),
         Row(D9, "ARC + time harmonics 1..5, twin-tuned, identified θ̂(0) and ψ_n", arc_time_twin(100.0, D9_HARMONICS),
             sine9, 10_000, (None, None, 23.0), start_v=-2.0, anchor_offset_um=1.5),

@@ -74,9 +74,25 @@ def sweep_rows() -> list[B.Row]:
     return out
 
 
+def tune_rows() -> list[B.Row]:
+    """The feedback gain k of the twin-tuned row (and γ4 with it) about the default, on twin 2.1.0."""
+    from dataclasses import replace
+
+    g = B.TWIN_HARMONICS.gamma_theta[:3]
+    out = [_tuned("bench default")]
+    settings = [(f"k {k:g}, γ4 2e6", k, 2e6) for k in (3500.0, 3750.0, 4000.0, 4250.0)]
+    settings += [("k 3750, γ4 1.5e6", 3750.0, 1.5e6), ("k 4000, γ4 1e6", 4000.0, 1e6)]
+    for name, k, g4 in settings:
+        if replace(B.TWIN_HARMONICS, k=k, gamma_theta=g + (g4,)) != B.TWIN_HARMONICS:
+            out.append(_tuned(name + (" (twin 2.0.0's default)" if k == 3500.0 else ""), k=k, gamma_theta=g + (g4,)))
+    return out
+
+
 def _rows(which: str) -> list[B.Row]:
     if which == "sweep":
         return sweep_rows()
+    if which == "tune":
+        return tune_rows()
     rows = [r for r in B.all_rows() if r.case == B.T452 and r.closed_floor]
     if which == "twin":
         rows = [r for r in rows if "twin-tuned" in r.controller]
@@ -221,9 +237,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seeds", default="1-8", help="e.g. 1-8 or 1,3,5")
     ap.add_argument("--init", choices=("thesis", "quick"), default="thesis")
     ap.add_argument("--periods", type=float, default=20.0)
-    ap.add_argument("--rows", choices=("twin", "all", "sweep"), default="twin",
+    ap.add_argument("--rows", choices=("twin", "all", "sweep", "tune"), default="twin",
                     help="twin: the twin-tuned harmonic row; all: every §4.5.2 sine ARC row with a closed-loop floor; "
-                         "sweep: variants of the twin-tuned row's settings (sweep_rows)")
+                         "sweep: variants of the twin-tuned row's settings (sweep_rows); tune: its k (tune_rows)")
     ap.add_argument("--jobs", type=int, default=2, help="worker processes for part 3")
     ap.add_argument("--no-model", action="store_true", help="skip parts 1 and 2")
     a = ap.parse_args(argv)

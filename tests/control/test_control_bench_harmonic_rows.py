@@ -86,6 +86,25 @@ def test_twin_tuned_triangle_row_uses_the_identified_theta0_and_phases_of_its_lo
     assert abs(ctrl.basis.adapt_phase_rad[-1]) > math.pi / 2
 
 
+def test_twin_tuned_sine_row_of_4_5_2_builds_the_harmonic_tuning() -> None:
+    """§4.5.2's 2.4 µm sine row: harmonics 1..9 turned by ψ_n of its own loop, k and Γ of
+    HarmonicTuning (re-tuned for twin 2.1.0: k 3750, γ4 1.5e6), identified θ̂(0)."""
+    from piezo_hil.control.harmonic import harmonic_adapt_phases
+
+    r = row(bench.T452, "ARC + time harmonics 1..9, twin-tuned, identified θ̂(0) and ψ_n")
+    assert r.closed_floor and r.thesis == (33.6, 4.36, 3.07)
+    ctrl, fake = build(r)
+    hs = tuple(range(1, 10))
+    assert ctrl.basis.harmonics == hs and ctrl.basis.freq_hz == 100.0
+    assert set(fake.ku_asked) == {(10_000, 0.0, 2.4)}
+    cfg = ctrl.cfg
+    assert cfg.k == bench.TWIN_HARMONICS.k == 3750.0
+    assert cfg.gamma == (4.0, 4e5, 4e5, 1.5e6) + (2e5,) * 18
+    assert cfg.theta0[:3] == clamped(theta0_from(FIT, KU)[:3], cfg) and cfg.theta4_at_rest
+    assert cfg.theta_min[4:] == (-500.0,) * 18 and cfg.theta_max[4:] == (500.0,) * 18
+    assert ctrl.basis.adapt_phase_rad == harmonic_adapt_phases(100.0, hs, cfg, FIT, KU, 10_000)
+
+
 def test_twin_tuned_9um_row() -> None:
     r = row(bench.D9, "ARC + time harmonics 1..5, twin-tuned, identified θ̂(0) and ψ_n")
     ctrl, fake = build(r)
@@ -97,7 +116,10 @@ def test_twin_tuned_9um_row() -> None:
         assert math.isclose(got, want)
     disp, _ = build(row(bench.D9, "ARC + displacement harmonics 1,2,3, twin-tuned"))
     assert isinstance(disp.basis, DisplacementHarmonics) and disp.basis.harmonics == (1, 2, 3)
-    assert disp.cfg.k == 7000.0 and disp.cfg.theta4_at_rest and disp.cfg.theta0[:3] == (1.6, 600.0, 600.0)
+    assert disp.cfg.k == 6000.0 and disp.cfg.theta4_at_rest and disp.cfg.theta0[:3] == (1.6, 600.0, 600.0)
+    for got, want in zip(disp.cfg.gamma, (8.0 * s, 8e5 * s, 8e5 * s, 2e6) + (1e5,) * 6):
+        assert math.isclose(got, want)
+    assert disp.cfg.theta_min[4:] == (-500.0,) * 6 and disp.cfg.theta_max[4:] == (500.0,) * 6
 
 
 def test_dahl_rows_drive_the_model_at_g_d_and_say_so() -> None:

@@ -113,7 +113,8 @@ def test_bode_integral_of_the_held_twin_tuned_loop_is_zero_so_noise_is_amplified
     assert abs(bode_mean_log(S)) < 2e-3                   # mean ln|S| = 0 (stable, strictly proper)
     assert noise_gain(S) > 1.0                            # Jensen: mean |S|² ≥ exp(2 mean ln|S|) = 1
     assert np.min(np.abs(S[np.argmin(np.abs(f - 300.0))])) < 0.05   # a resonator's notch at 300 Hz
-    # a faster loop, still stable, pushes the noise up more (the waterbed): k 5000 against 3500
+    # a faster loop, still stable, pushes the noise up more (the waterbed): k 5000 against the row's 3750
+    assert ctrl.cfg.k < 5000.0
     fast = ARC(ctrl.cfg.with_(k=5000.0), ctrl.basis)
     S8 = _sensitivity(fast, psi, f, x1=1.0)
     assert abs(bode_mean_log(S8)) < 2e-3 and noise_gain(S8) > noise_gain(S)
