@@ -924,8 +924,9 @@ def markdown(run: BenchRun) -> str:
               "stage (k_u 0.7-1.2 µm/V); they are kept for reference. 'identified θ̂(0)' rows start from "
               "θ̂1..θ̂3(0) = 1/(b0 k_u), 1/(τ b0 k_u), 1/(τ b0) of the identified step (§3.2.2) and the loop's "
               "k_u (§3.3.1), with θ̂4(0) at rest where the stage starts: the configuration a tracking run "
-              "loads. The 'twin-tuned' harmonic row (k 3500, harmonics 1..9, each adapted on its basis turned "
-              "by the identified phase ψ_n of the path from v to e) is explained in docs/control.md.",
+              f"loads. The 'twin-tuned' harmonic row (k {TWIN_HARMONICS.k:g}, harmonics 1..9, each adapted on "
+              "its basis turned by the identified phase ψ_n of the path from v to e) is explained in "
+              "docs/control.md.",
               *([n] if (n := floor_note(run)) else []),
               "- PID at 10 kHz has no notch: the 5.6 kHz resonance is above the Nyquist frequency.",
               _cost_note(run),

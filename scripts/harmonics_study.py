@@ -16,7 +16,8 @@ Parts: tri (50 Hz pseudo-triangle, §4.5.2), d9 (9 µm 100 Hz sine, §4.6.2), t3
 s10 (10 µm 100 Hz sine, §3.5.1), d9span (the best any displacement- or time-harmonic amplitudes
 could do on the 9 µm sine, with θ̂1..θ̂3 as adapted and with them free: least-squares and minimax
 bounds through the linearised loop, ω_s at period 2L and L), d9fix (displacement harmonic 1 with
-θ̂1..θ̂3 held where d9span's θ-free fit puts them), idb (bounds from ranges about the identified
+θ̂1..θ̂3 held where d9span's θ-free fit puts them), d9k (the 9 µm displacement rows against k and Γ_h:
+which ring, which settle, on twin 2.1.0), idb (bounds from ranges about the identified
 values against the thesis's, on the Table 3.1, §4.5.2 and 9 µm rows), d9dahl (the 9 µm rows and
 bounds on a plant that is the thesis's Dahl model with its step dynamics, and the twin's 9 µm minor
 loop beside the model's).
@@ -461,7 +462,31 @@ def d9dahl(opts: B.BenchOptions) -> str:
     return "\n".join(out)
 
 
-PARTS = {"tri": tri_rows, "d9": d9_rows, "t33": t33_rows, "s10": s10_rows, "d9span": d9span_rows, "idb": idb_rows, "d9fix": d9fix_rows}
+def d9k_rows() -> list[B.Row]:
+    """The 9 µm displacement rows against k on twin 2.1.0: the thesis's settings (one harmonic, Γ
+    of ``arc_disp``) at its k 8000 and below, and the twin-tuned harmonics 1, 2, 3 at k × Γ_h (the
+    benchmark's row is k 6000, Γ_h 1e5: ``bench.D9_DISP``). Run with ``--periods 100`` to tell a
+    loop that rings and settles from one that keeps oscillating (the rest's rms of the last 10)."""
+    def row(name: str, make: object) -> B.Row:
+        return B.Row("d9k", name, make, S9, 10_000, start_v=-2.0, anchor_offset_um=1.5)  # type: ignore[arg-type]
+
+    def thesis_at(k: float) -> object:
+        def make(c: B.RowContext) -> ARC:
+            a = B.arc_disp(9.0)(c)
+            return ARC(a.cfg.with_(k=k), a.basis)
+        return make
+
+    rows = [row(f"displacement 1, thesis's settings, k {k:g}", thesis_at(k))
+            for k in (8000.0, 7500.0, 7250.0, 7000.0, 6000.0, 5000.0)]
+    for k in (7000.0, 6000.0, 5000.0, 4000.0, 3500.0, 3000.0):
+        for gh in ((5e4, 1e5, 2e5) if k in (7000.0, 6000.0) else (1e5,)):
+            rows.append(row(f"displacement (1, 2, 3), k {k:g}, Γh {gh:g}",
+                            B.arc_disp_twin(9.0, (1, 2, 3), k, gamma_h=gh)))
+    return rows
+
+
+PARTS = {"tri": tri_rows, "d9": d9_rows, "t33": t33_rows, "s10": s10_rows, "d9span": d9span_rows, "idb": idb_rows,
+         "d9fix": d9fix_rows, "d9k": d9k_rows}
 
 
 def decompose(res: object, period_s: float, rate_hz: int, n_periods: int = 10, n_harm: int = 12) -> str:
@@ -482,10 +507,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--part", default="tri,d9,t33,s10", help="comma-separated: " + ", ".join(PARTS))
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--init", choices=("thesis", "quick"), default="thesis")
+    ap.add_argument("--periods", type=float, default=20.0, help="periods per row (the benchmark's 20)")
     a = ap.parse_args(argv)
     opts = B.BenchOptions(init_rate_v_per_s=0.1 if a.init == "thesis" else 10.0,
                           hold_s=10.0 if a.init == "thesis" else 0.5, seed=a.seed, cost_ticks=10,
-                          keep_results=True)
+                          keep_results=True, periods=a.periods)
     for part in (p.strip() for p in a.part.split(",") if p.strip()):
         if part == "d9dahl":
             print(f"== d9dahl, seed {a.seed}, {a.init} initialisation ==")

@@ -200,3 +200,32 @@ def test_time_harmonics_on_top_of_dahl_feedforward_take_what_the_model_leaves() 
     assert with_h < 0.7 * alone, (with_h, alone)
     assert any(abs(a) > 1.0 for a in ctrl.theta[4:])                   # the amplitudes did adapt
     assert all(lo <= t <= hi for t, lo, hi in zip(ctrl.theta, ctrl.cfg.theta_min, ctrl.cfg.theta_max))
+
+
+# --- the 9 µm displacement row on the twin -----------------------------------------------------------
+def test_9um_displacement_row_settles_on_the_twin_where_k_7000_keeps_ringing() -> None:
+    """Twin 2.1.0's 10 kHz loop lag leaves k 7000 (the row's 2.0.0 gain) ringing at about 1 kHz on
+    the 9 µm loop's steep mid-branch; the row's k 6000 settles: the last 10 periods' error is periodic
+    (what the basis leaves) plus a few nm of noise (quick initialisation, 20 periods)."""
+    import copy
+
+    r = row(bench.D9, "ARC + displacement harmonics 1,2,3, twin-tuned")
+    held = bench.initialised_bridge(bench.BenchOptions(init_rate_v_per_s=10.0, hold_s=0.5, seed=3), 10_000, -2.0)
+    try:
+        def run(make: Any) -> tuple[float, float]:
+            ctx = bench.RowContext(_Bench(), r.rate_hz, r.start_v, trajectory_span_um(r.traj))  # type: ignore[arg-type]
+            b = copy.deepcopy(held)
+            try:
+                res = bench.track(b, make(ctx), r.traj, rate_hz=r.rate_hz, periods=20, initialise=None, start=None,
+                                  held_v=r.start_v, anchor_offset_um=r.anchor_offset_um, bridge_opts=bench.BENCH_BRIDGE)
+            finally:
+                b.close()
+            e = (res.y_um - res.yd_um)[-1000:].reshape(10, 100) * 1e3
+            return res.metrics["measured"].e_F_nm, float(np.std(e - e.mean(axis=0)))
+
+        e_f, aperiodic = run(r.make)
+        assert aperiodic < 10.0 and e_f < 120.0, (e_f, aperiodic)
+        e_f7, aperiodic7 = run(bench.arc_disp_twin(9.0, (1, 2, 3), 7000.0))
+        assert aperiodic7 > 10 * aperiodic and e_f7 > 5 * e_f, (e_f7, aperiodic7)
+    finally:
+        held.close()
