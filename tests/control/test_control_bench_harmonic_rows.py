@@ -86,6 +86,25 @@ def test_twin_tuned_triangle_row_uses_the_identified_theta0_and_phases_of_its_lo
     assert abs(ctrl.basis.adapt_phase_rad[-1]) > math.pi / 2
 
 
+def test_twin_tuned_sine_row_of_4_5_2_builds_the_harmonic_tuning() -> None:
+    """§4.5.2's 2.4 µm sine row: harmonics 1..9 turned by ψ_n of its own loop, k and Γ of
+    HarmonicTuning (re-tuned for twin 2.1.0: k 3750, γ4 1.5e6), identified θ̂(0)."""
+    from piezo_hil.control.harmonic import harmonic_adapt_phases
+
+    r = row(bench.T452, "ARC + time harmonics 1..9, twin-tuned, identified θ̂(0) and ψ_n")
+    assert r.closed_floor and r.thesis == (33.6, 4.36, 3.07)
+    ctrl, fake = build(r)
+    hs = tuple(range(1, 10))
+    assert ctrl.basis.harmonics == hs and ctrl.basis.freq_hz == 100.0
+    assert set(fake.ku_asked) == {(10_000, 0.0, 2.4)}
+    cfg = ctrl.cfg
+    assert cfg.k == bench.TWIN_HARMONICS.k == 3750.0
+    assert cfg.gamma == (4.0, 4e5, 4e5, 1.5e6) + (2e5,) * 18
+    assert cfg.theta0[:3] == clamped(theta0_from(FIT, KU)[:3], cfg) and cfg.theta4_at_rest
+    assert cfg.theta_min[4:] == (-500.0,) * 18 and cfg.theta_max[4:] == (500.0,) * 18
+    assert ctrl.basis.adapt_phase_rad == harmonic_adapt_phases(100.0, hs, cfg, FIT, KU, 10_000)
+
+
 def test_twin_tuned_9um_row() -> None:
     r = row(bench.D9, "ARC + time harmonics 1..5, twin-tuned, identified θ̂(0) and ψ_n")
     ctrl, fake = build(r)
@@ -97,7 +116,10 @@ def test_twin_tuned_9um_row() -> None:
         assert math.isclose(got, want)
     disp, _ = build(row(bench.D9, "ARC + displacement harmonics 1,2,3, twin-tuned"))
     assert isinstance(disp.basis, DisplacementHarmonics) and disp.basis.harmonics == (1, 2, 3)
-    assert disp.cfg.k == 7000.0 and disp.cfg.theta4_at_rest and disp.cfg.theta0[:3] == (1.6, 600.0, 600.0)
+    assert disp.cfg.k == 6000.0 and disp.cfg.theta4_at_rest and disp.cfg.theta0[:3] == (1.6, 600.0, 600.0)
+    for got, want in zip(disp.cfg.gamma, (8.0 * s, 8e5 * s, 8e5 * s, 2e6) + (1e5,) * 6):
+        assert math.isclose(got, want)
+    assert disp.cfg.theta_min[4:] == (-500.0,) * 6 and disp.cfg.theta_max[4:] == (500.0,) * 6
 
 
 def test_dahl_rows_drive_the_model_at_g_d_and_say_so() -> None:
@@ -178,3 +200,32 @@ def test_time_harmonics_on_top_of_dahl_feedforward_take_what_the_model_leaves() 
     assert with_h < 0.7 * alone, (with_h, alone)
     assert any(abs(a) > 1.0 for a in ctrl.theta[4:])                   # the amplitudes did adapt
     assert all(lo <= t <= hi for t, lo, hi in zip(ctrl.theta, ctrl.cfg.theta_min, ctrl.cfg.theta_max))
+
+
+# --- the 9 µm displacement row on the twin -----------------------------------------------------------
+def test_9um_displacement_row_settles_on_the_twin_where_k_7000_keeps_ringing() -> None:
+    """Twin 2.1.0's 10 kHz loop lag leaves k 7000 (the row's 2.0.0 gain) ringing at about 1 kHz on
+    the 9 µm loop's steep mid-branch; the row's k 6000 settles: the last 10 periods' error is periodic
+    (what the basis leaves) plus a few nm of noise (quick initialisation, 20 periods)."""
+    import copy
+
+    r = row(bench.D9, "ARC + displacement harmonics 1,2,3, twin-tuned")
+    held = bench.initialised_bridge(bench.BenchOptions(init_rate_v_per_s=10.0, hold_s=0.5, seed=3), 10_000, -2.0)
+    try:
+        def run(make: Any) -> tuple[float, float]:
+            ctx = bench.RowContext(_Bench(), r.rate_hz, r.start_v, trajectory_span_um(r.traj))  # type: ignore[arg-type]
+            b = copy.deepcopy(held)
+            try:
+                res = bench.track(b, make(ctx), r.traj, rate_hz=r.rate_hz, periods=20, initialise=None, start=None,
+                                  held_v=r.start_v, anchor_offset_um=r.anchor_offset_um, bridge_opts=bench.BENCH_BRIDGE)
+            finally:
+                b.close()
+            e = (res.y_um - res.yd_um)[-1000:].reshape(10, 100) * 1e3
+            return res.metrics["measured"].e_F_nm, float(np.std(e - e.mean(axis=0)))
+
+        e_f, aperiodic = run(r.make)
+        assert aperiodic < 10.0 and e_f < 120.0, (e_f, aperiodic)
+        e_f7, aperiodic7 = run(bench.arc_disp_twin(9.0, (1, 2, 3), 7000.0))
+        assert aperiodic7 > 10 * aperiodic and e_f7 > 5 * e_f, (e_f7, aperiodic7)
+    finally:
+        held.close()
