@@ -21,13 +21,15 @@ import signal
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 
-__all__ = ["ServerHandle", "ServerStartError", "read_exactly", "serve_pty", "serve_tcp", "start_server"]
+__all__ = ["ServerHandle", "ServerStartError", "read_exactly", "serve_in_thread", "serve_pty", "serve_tcp",
+           "start_server"]
 
 _REPO_ROOT = Path(__file__).resolve().parent.parent
 
@@ -178,6 +180,34 @@ def serve_tcp(*, port: int = 0, echo: bool = False, echo_tick_s: float | None = 
                         realtime=realtime, paced_echo_hz=paced_echo_hz, rt_priority=rt_priority, extra=extra)
     with _running(start_server(argv, lambda line: f"socket://127.0.0.1:{int(line)}")) as handle:
         yield handle
+
+
+@contextmanager
+def serve_in_thread(serve: Callable[..., object], device: object, log: Callable[[str], None] | None = None,
+                    **options: object) -> Iterator[str]:
+    """Run ``serve(device, ...)`` (``firmware_sim.serve.serve_pty``/``serve_tcp``) in a thread of
+    this process and yield its URL; leaving the block stops it and checks the thread ended.
+    ``log`` gets the server's log lines (dropped by default); ``options`` go to ``serve``."""
+    ready: list[str] = []
+    stop = threading.Event()
+    got = threading.Event()
+
+    def on_ready(where: object) -> None:
+        ready.append(f"serial://{where}" if isinstance(where, str) else f"socket://127.0.0.1:{where}")
+        got.set()
+
+    kwargs = {"on_ready": on_ready, "stop": stop.is_set, "log": log or (lambda _m: None), **options}
+    th = threading.Thread(target=serve, args=(device,), kwargs=kwargs, daemon=True)
+    th.start()
+    if not got.wait(5.0):
+        stop.set()
+        raise ServerStartError(f"{getattr(serve, '__name__', serve)} did not report where it listens in 5 s")
+    try:
+        yield ready[0]
+    finally:
+        stop.set()
+        th.join(5.0)
+        assert not th.is_alive(), "the server thread did not stop"
 
 
 def read_exactly(transport: object, n: int, timeout_s: float = 5.0) -> bytes:

@@ -4,14 +4,13 @@ from __future__ import annotations
 
 import gc
 import os
-import threading
 import time
 
 import pytest
 
 from firmware_sim.echo import PacedEchoDevice
 from firmware_sim.serve import serve_pty, serve_tcp
-from firmware_sim.testing import read_exactly
+from firmware_sim.testing import read_exactly, serve_in_thread
 from piezo_hil.hal.rt import apply_realtime
 from piezo_hil.hal.transports.serial import open_serial
 
@@ -21,20 +20,8 @@ def test_spinning_server_runs_the_paced_device_and_logs_its_lateness(serve) -> N
     """With spin_s the server still answers input and ticks; on link loss it logs tick lateness."""
     dev = PacedEchoDevice(rate_hz=1000.0)
     logs: list[str] = []
-    ready: list[str] = []
-    stop = threading.Event()
-    got = threading.Event()
-
-    def on_ready(where: object) -> None:
-        ready.append(f"serial://{where}" if isinstance(where, str) else f"socket://127.0.0.1:{where}")
-        got.set()
-
-    th = threading.Thread(target=serve, args=(dev,), daemon=True,
-                          kwargs={"on_ready": on_ready, "stop": stop.is_set, "log": logs.append, "spin_s": 3e-4})
-    th.start()
-    assert got.wait(5.0)
-    try:
-        t = open_serial(ready[0])
+    with serve_in_thread(serve, dev, log=logs.append, spin_s=3e-4) as url:
+        t = open_serial(url)
         t.write(bytes(16))                       # the first host byte starts the device's clock
         first = read_exactly(t, 16 * 20, timeout_s=5.0)   # 20 ticks' samples at 1 kHz
         assert len(first) >= 320
@@ -42,10 +29,6 @@ def test_spinning_server_runs_the_paced_device_and_logs_its_lateness(serve) -> N
         deadline = time.monotonic() + 5.0
         while not any("poll lateness" in line for line in logs) and time.monotonic() < deadline:
             time.sleep(0.01)
-    finally:
-        stop.set()
-        th.join(5.0)
-    assert not th.is_alive()
     seqs = [int.from_bytes(first[i:i + 4], "little") for i in range(0, 320, 16)]
     assert seqs == sorted(seqs) and seqs[-1] - seqs[0] >= 19   # one sample per tick, in order
     (line,) = [ln for ln in logs if "poll lateness" in ln]
@@ -78,28 +61,13 @@ def test_spinning_host_transport_reads_replies_and_still_sees_a_hang_up(serve) -
     from firmware_sim.echo import EchoDevice
     from piezo_hil.errors import BridgeConnectionError
 
-    ready: list[str] = []
-    stop = threading.Event()
-    got = threading.Event()
-
-    def on_ready(where: object) -> None:
-        ready.append(f"serial://{where}" if isinstance(where, str) else f"socket://127.0.0.1:{where}")
-        got.set()
-
-    th = threading.Thread(target=serve, args=(EchoDevice(),), daemon=True,
-                          kwargs={"on_ready": on_ready, "stop": stop.is_set, "log": lambda m: None})
-    th.start()
-    assert got.wait(5.0)
-    t = open_serial(ready[0] + "?spin_us=300")
-    try:
+    with serve_in_thread(serve, EchoDevice()) as url:
+        t = open_serial(url + "?spin_us=300")
         assert t.spin_s == pytest.approx(3e-4)  # type: ignore[attr-defined]
         for k in range(50):
             t.write(bytes([k + 1]) * 16)
             assert read_exactly(t, 16) == bytes([k + 1]) * 16
         assert t.read(0.001) == b""            # nothing more: spin, then poll, then empty
-    finally:
-        stop.set()
-        th.join(5.0)
     with pytest.raises(BridgeConnectionError):  # the server is gone: a lost link, spin or not
         deadline = time.monotonic() + 5.0
         while time.monotonic() < deadline:

@@ -10,14 +10,13 @@ from __future__ import annotations
 import math
 import threading
 import time
-from collections.abc import Callable, Iterator
-from contextlib import contextmanager
+from collections.abc import Callable
 
 import pytest
 
 from firmware_sim.echo import EchoDevice
 from firmware_sim.serve import ByteDevice, serve_pty, serve_tcp
-from firmware_sim.testing import read_exactly
+from firmware_sim.testing import read_exactly, serve_in_thread
 from piezo_hil.hal.transports.direct import DirectTransport
 from piezo_hil.hal.transports.serial import open_serial
 
@@ -52,28 +51,6 @@ class RecordingDevice:
             return [k for k, _ in self.calls]
 
 
-@contextmanager
-def threaded(serve: Callable[..., object], device: ByteDevice) -> Iterator[str]:
-    ready: list[str] = []
-    stop = threading.Event()
-    got = threading.Event()
-
-    def on_ready(where: object) -> None:
-        ready.append(f"serial://{where}" if isinstance(where, str) else f"socket://127.0.0.1:{where}")
-        got.set()
-
-    th = threading.Thread(target=serve, args=(device,),
-                          kwargs={"on_ready": on_ready, "stop": stop.is_set, "log": lambda m: None}, daemon=True)
-    th.start()
-    assert got.wait(5.0)
-    try:
-        yield ready[0]
-    finally:
-        stop.set()
-        th.join(5.0)
-        assert not th.is_alive()
-
-
 def _wait_for(pred: Callable[[], bool], timeout_s: float = 5.0) -> bool:
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
@@ -86,7 +63,7 @@ def _wait_for(pred: Callable[[], bool], timeout_s: float = 5.0) -> bool:
 @pytest.mark.parametrize("serve", [serve_pty, serve_tcp], ids=["pty", "tcp"])
 def test_lockstep_device_gets_receive_and_link_lost_but_no_polls(serve) -> None:
     dev = RecordingDevice()
-    with threaded(serve, dev) as url:
+    with serve_in_thread(serve, dev) as url:
         t = open_serial(url)
         t.write(b"abc")
         assert read_exactly(t, 3) == b"abc"
@@ -104,7 +81,7 @@ def test_lockstep_device_gets_receive_and_link_lost_but_no_polls(serve) -> None:
 @pytest.mark.parametrize("serve", [serve_pty, serve_tcp], ids=["pty", "tcp"])
 def test_real_time_device_is_polled_about_every_interval(serve) -> None:
     dev = RecordingDevice(interval_s=0.005)
-    with threaded(serve, dev) as url:
+    with serve_in_thread(serve, dev) as url:
         t = open_serial(url)
         t.write(b"x")
         assert read_exactly(t, 1) == b"x"
