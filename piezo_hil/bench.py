@@ -355,11 +355,9 @@ def identified_bounds(c: RowContext, cfg: ARCConfig) -> ARCConfig:
     identified (``ranges_from_identified``: the step fit, the row's k_u × (0.74, 1.26), offset 0.1 ×
     the row's span) instead of the thesis's stage's; θ̂(0) is moved inside, the basis amplitudes'
     bounds are kept."""
-    from piezo_hil.identification.dynamics import arc_bounds, ranges_from_identified
+    from piezo_hil.identification.dynamics import arc_config_from_ranges, ranges_from_identified
 
-    lo, hi = arc_bounds(ranges_from_identified(c.step_fit, c.ku, c.span_um))
-    th0 = tuple(min(max(t, a), b) for t, a, b in zip(cfg.theta0[:4], lo, hi))
-    return cfg.with_(theta0=th0 + cfg.theta0[4:], theta_min=lo + cfg.theta_min[4:], theta_max=hi + cfg.theta_max[4:])
+    return arc_config_from_ranges(ranges_from_identified(c.step_fit, c.ku, c.span_um), cfg)
 
 
 def arc_disp_identified(span_um: float, harmonics: Sequence[int] = (1,), k: float = 7000.0) -> Callable[[RowContext], ARC]:

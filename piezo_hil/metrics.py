@@ -128,11 +128,16 @@ def closed_loop_floor(t_s: ArrayLike, y_um: ArrayLike, yd_um: ArrayLike, period_
     if n_row > t.size:
         raise DataError(f"closed_loop_floor: the hold ({t.size} samples) is shorter than the row ({n_row})")
     ef = tracking_metrics(t[:n_row], y[:n_row], yd[:n_row], period_s).e_F_nm
-    e = (y - yd)[int(round(settle_s / dt)):]
-    w = window_max_um(e, 1.0 / dt, 2.0 * period_s, remove_mean=False) * 1e3
-    n = w.size * int(round(2.0 * period_s / dt))
-    return NoiseFloor(ef, float(np.mean(w)), float(np.min(w)), float(np.max(w)), int(w.size),
-                      float(np.sqrt(np.mean(e[:n] ** 2)) * 1e3))
+    return _window_floor(ef, (y - yd)[int(round(settle_s / dt)):], 1.0 / dt, period_s)
+
+
+def _window_floor(e_F_nm: float, e_um: np.ndarray, rate_hz: float, period_s: float) -> NoiseFloor:
+    """A :class:`NoiseFloor` with ``e_F_nm`` and the two-period window statistic and RMS of ``e_um``
+    (over its whole windows)."""
+    w = window_max_um(e_um, rate_hz, 2.0 * period_s, remove_mean=False) * 1e3
+    n = w.size * int(round(2.0 * period_s * rate_hz))
+    return NoiseFloor(e_F_nm, float(np.mean(w)), float(np.min(w)), float(np.max(w)), int(w.size),
+                      float(np.sqrt(np.mean(e_um[:n] ** 2)) * 1e3))
 
 
 def tracking_noise_floor(e_a_um: ArrayLike, e_b_um: ArrayLike, rate_hz: float, period_s: float,
@@ -149,7 +154,5 @@ def tracking_noise_floor(e_a_um: ArrayLike, e_b_um: ArrayLike, rate_hz: float, p
         raise DataError(f"tracking_noise_floor: two 1-D errors of one length ≥ {last_periods} periods "
                         f"({n} samples, at least 2 periods) needed, got {a.shape} and {b.shape}")
     d = (a - b)[-n:] / np.sqrt(2.0)
-    w = window_max_um(d, rate_hz, 2.0 * period_s, remove_mean=False) * 1e3
     m = int(round(2.0 * period_s * rate_hz))
-    return NoiseFloor(float(np.max(np.abs(d[-m:])) * 1e3), float(np.mean(w)), float(np.min(w)), float(np.max(w)),
-                      int(w.size), float(np.sqrt(np.mean(d[: w.size * m] ** 2)) * 1e3))
+    return _window_floor(float(np.max(np.abs(d[-m:])) * 1e3), d, rate_hz, period_s)
