@@ -31,11 +31,12 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from arc_loop_margin import loop  # noqa: E402
+from arc_loop_margin import twin_dynamics  # noqa: E402
 
 from piezo_hil.bench import BENCH_BRIDGE, BenchContext, BenchOptions, Row, RowContext, identify_model  # noqa: E402
 from piezo_hil.control.arc import ARC, ARCConfig  # noqa: E402
 from piezo_hil.control.harmonic import arc_time_harmonics  # noqa: E402
+from piezo_hil.control.loop import arc_hold_loop  # noqa: E402
 from piezo_hil.procedures.track import track  # noqa: E402
 from piezo_hil.trajectories import Sine  # noqa: E402
 
@@ -90,24 +91,10 @@ class Setting:
 def noise_gain(cfg: ARCConfig, hs: tuple[int, ...], slope: float,
                psi: tuple[float, ...] | None = None) -> tuple[float, float, float]:
     """sqrt(mean |S|²) over 1..4999 Hz, peak |S| and its frequency, of the linearised loop
-    (scripts/arc_loop_margin.py's twin model). A pair adapted on the basis turned by ψ is the
-    resonator γ [cos ψ · s/(s² + ω²) + sin ψ · ω/(s² + ω²)] from e to v (impulse response
-    γ cos(ωt - ψ)), discretised like arc_loop_margin's."""
+    (``piezo_hil.control.loop.arc_hold_loop`` around scripts/arc_loop_margin.py's twin model
+    scaled by the slope): each pair adapted on the basis turned by ψ is a resonator from e to v."""
     f = np.linspace(1.0, 0.5 * FS - 1.0, 20_000)
-    L = loop(FS, cfg.k, cfg.theta0[1], cfg.theta0[2], slope, f, cfg.gamma[3])
-    if hs:
-        z = np.exp(2j * np.pi * f / FS)
-        zi = 1 / z
-        dt = 1.0 / FS
-        c = np.zeros_like(z)
-        for j, (n, g) in enumerate(zip(hs, cfg.gamma[4::2])):
-            w = 2 * np.pi * F0 * n
-            cw, sw = np.cos(w * dt), np.sin(w * dt)
-            den = 1 - 2 * cw * zi + zi ** 2
-            p = psi[j] if psi else 0.0
-            c = c + g * dt * (np.cos(p) * (zi * cw - zi ** 2) + np.sin(p) * zi * sw) / den
-        L0 = loop(FS, 1.0, 0.0, cfg.theta0[2], slope, f)          # dt/(z - 1 + θ3 dt)·S·G per unit c
-        L = L + L0 * c
+    L = arc_hold_loop(f, cfg, slope * twin_dynamics(FS, f), FS, hs, F0, psi)
     S = np.abs(1.0 / (1.0 + L))
     i = int(np.argmax(S))
     return float(np.sqrt(np.mean(S ** 2))), float(S[i]), float(f[i])
@@ -180,30 +167,25 @@ def sweep3() -> list[Setting]:
     return out
 
 
+def _psi_grid(harmonic_sets: tuple[tuple[int, ...], ...], ks: tuple[float, ...],
+              g13s: tuple[tuple[float, float, float], ...], g4s: tuple[float, ...],
+              ghs: tuple[float, ...]) -> list[Setting]:
+    """Every combination, each harmonic adapted on its basis turned by ψ_n, θ̂(0) identified, θ̂4(0) at rest."""
+    return [Setting(f"1..{len(hs)} k {k:.0f} Γ {g13[0]:g},{g13[1]:.0e} γ4 {g4:.0e} Γh {gh:.0e} ψ",
+                    hs=hs, k=k, g13=g13, g4=g4, gh=gh, identified=True, rest=True, lead=1.0)
+            for hs in harmonic_sets for k in ks for g13 in g13s for g4 in g4s for gh in ghs]
+
+
 def sweep4() -> list[Setting]:
     """Around the best of sweep3: θ̂1..θ̂3's and θ̂4's rates, k, the harmonics, with ψ_n."""
-    out = []
-    for hs in ((1, 2, 3, 4, 5), tuple(range(1, 8))):
-        for k in (3500.0, 4000.0, 5000.0):
-            for g13 in ((2.0, 2e5, 2e5), (4.0, 4e5, 4e5), (8.0, 8e5, 8e5)):
-                for g4 in (5e5, 2e6):
-                    for gh in (1e5, 2e5):
-                        out.append(Setting(f"1..{len(hs)} k {k:.0f} Γ {g13[0]:g},{g13[1]:.0e} γ4 {g4:.0e} Γh {gh:.0e} ψ",
-                                           hs=hs, k=k, g13=g13, g4=g4, gh=gh, identified=True, rest=True, lead=1.0))
-    return out
+    return _psi_grid(((1, 2, 3, 4, 5), tuple(range(1, 8))), (3500.0, 4000.0, 5000.0),
+                     ((2.0, 2e5, 2e5), (4.0, 4e5, 4e5), (8.0, 8e5, 8e5)), (5e5, 2e6), (1e5, 2e5))
 
 
 def sweep5() -> list[Setting]:
     """Between the fast and the slow θ adaptation of sweep4, harmonics 1..7 and 1..9 with ψ_n."""
-    out = []
-    for hs in (tuple(range(1, 8)), tuple(range(1, 10))):
-        for k in (3500.0, 4000.0, 4500.0):
-            for g13 in ((3.0, 3e5, 3e5), (4.0, 4e5, 4e5), (6.0, 6e5, 6e5)):
-                for g4 in (1e6, 2e6):
-                    for gh in (2e5, 3e5):
-                        out.append(Setting(f"1..{len(hs)} k {k:.0f} Γ {g13[0]:g},{g13[1]:.0e} γ4 {g4:.0e} Γh {gh:.0e} ψ",
-                                           hs=hs, k=k, g13=g13, g4=g4, gh=gh, identified=True, rest=True, lead=1.0))
-    return out
+    return _psi_grid((tuple(range(1, 8)), tuple(range(1, 10))), (3500.0, 4000.0, 4500.0),
+                     ((3.0, 3e5, 3e5), (4.0, 4e5, 4e5), (6.0, 6e5, 6e5)), (1e6, 2e6), (2e5, 3e5))
 
 
 def sweep() -> list[Setting]:
