@@ -47,6 +47,7 @@ sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."
 from firmware_sim.echo import EchoDevice, PacedEchoDevice  # noqa: E402
 from firmware_sim.testing import serve_pty, serve_tcp  # noqa: E402
 from firmware_sim.usb import EmulatedUsbBackend  # noqa: E402
+from piezo_hil.hal.rt import machine_cpu_jiffies  # noqa: E402
 from piezo_hil.hal.transports.base import TransportBase  # noqa: E402
 from piezo_hil.hal.transports.direct import DirectTransport  # noqa: E402
 from piezo_hil.hal.transports.serial import open_serial  # noqa: E402
@@ -366,15 +367,6 @@ def paced_link(name: str, rate_hz: float) -> Iterator[TransportBase]:
         raise ValueError(name)
 
 
-def _cpu_stat() -> list[int]:
-    """The machine's CPU time counters (jiffies): user nice system idle iowait irq softirq steal."""
-    try:
-        with open("/proc/stat") as f:
-            return [int(x) for x in f.readline().split()[1:9]]
-    except (OSError, ValueError):
-        return [0] * 8
-
-
 def _busy_text(a: list[int], b: list[int]) -> str:
     d = [y - x for x, y in zip(a, b)]
     total = sum(d) or 1
@@ -385,9 +377,9 @@ def search_rate(run: Callable[[float], PacedResult], label: str, ladder: tuple[i
     """Climb the rate ladder until a run misses 0.1 % or more; return the highest rate that passed."""
     best = 0.0
     for rate in ladder:
-        st0 = _cpu_stat()
+        st0 = machine_cpu_jiffies()
         res = run(rate)
-        st1 = _cpu_stat()
+        st1 = machine_cpu_jiffies()
         verdict = "ok" if res.ok else "FAIL"
         note = LATENESS_NOTES[-1].split(": ", 1)[-1] if LATENESS_NOTES else ""
         print(f"    {label:13s} {rate:6d} Hz: {res.misses:6d} misses / {res.ticks:7d} ticks "
@@ -630,9 +622,9 @@ def bench_timer(seconds: float, period_s: float = 500e-6) -> None:
     print(f"\nTIMER: wake-up lateness of a bare {1 / period_s:g} Hz loop in the host process (its settings above), "
           f"{seconds:g} s each")
     for spin_us in (0.0, 150.0):
-        a = _cpu_stat()
+        a = machine_cpu_jiffies()
         lat = sorted(timer_lateness(seconds, period_s, spin_us * 1e-6))
-        b = _cpu_stat()
+        b = machine_cpu_jiffies()
         n = len(lat)
 
         def p(q: float) -> float:

@@ -38,6 +38,7 @@ os.environ.setdefault("CI", "1")  # no Rerun analytics
 
 import numpy as np  # noqa: E402
 
+from piezo_hil.hal.rt import machine_cpu_jiffies  # noqa: E402
 from piezo_hil.telemetry.mcap_sink import McapSink  # noqa: E402
 from piezo_hil.telemetry.publisher import NullRecorder, Publisher, RunInfo, SampleBlock  # noqa: E402
 from piezo_hil.telemetry.rerun_sink import RerunSink  # noqa: E402
@@ -146,17 +147,8 @@ def _proc_cpu(pid: int) -> float:
         return float("nan")
 
 
-def _cpu_times() -> list[int]:
-    """The machine's CPU time counters (/proc/stat: user nice system idle iowait irq softirq steal)."""
-    try:
-        with open("/proc/stat") as f:
-            return [int(x) for x in f.readline().split()[1:9]]
-    except (OSError, ValueError):
-        return [0] * 8
-
-
 def _steal_pct(a: list[int], b: list[int]) -> float:
-    """Share of the machine's CPU time taken by the hypervisor between two _cpu_times()."""
+    """Share of the machine's CPU time taken by the hypervisor between two machine_cpu_jiffies()."""
     d = [y - x for x, y in zip(a, b)]
     return 100.0 * d[7] / max(1, sum(d))
 
@@ -186,7 +178,7 @@ def begin(pub: Publisher) -> Any:
 def overhead(ticks: int, reps: int, inner: int, tmp: Path) -> None:
     modes = ["off", "null", "none", "mcap", "rerun", "both", "mcap/p", "both/p"]
     load0 = os.getloadavg()[0]
-    st0 = _cpu_times()
+    st0 = machine_cpu_jiffies()
     res: dict[str, list[float]] = {m: [] for m in modes}
     cpu: dict[str, list[float]] = {m: [] for m in modes}
     lost: dict[str, int] = {m: 0 for m in modes}
@@ -226,7 +218,7 @@ def overhead(ticks: int, reps: int, inner: int, tmp: Path) -> None:
     base = statistics.median(res["off"])
     bmin = min(res["off"])
     print(f"\n1. loop overhead ({ticks} ticks x {reps} reps in shuffled order; load average {load0:.2f} before,"
-          f" {os.getloadavg()[0]:.2f} after; {_steal_pct(st0, _cpu_times()):.0f} % of the machine's CPU time stolen"
+          f" {os.getloadavg()[0]:.2f} after; {_steal_pct(st0, machine_cpu_jiffies()):.0f} % of the machine's CPU time stolen"
           " by the hypervisor).")
     print("   Wall times include every wait for a CPU; on a loaded or oversubscribed machine trust the CPU columns.")
     print("   Wall clock µs/tick: median, best, best vs best off; 'paired': median over reps of (mode / recording")
@@ -272,7 +264,7 @@ def real_loop(ticks: int, reps: int, tmp: Path) -> None:
     cpu: dict[str, list[float]] = {m: [] for m in modes}
     wall: dict[str, list[float]] = {m: [] for m in modes}
     lost = dict.fromkeys(modes, 0)
-    load0, st0 = os.getloadavg()[0], _cpu_times()
+    load0, st0 = os.getloadavg()[0], machine_cpu_jiffies()
     order_rng = random.Random(3)
     for _ in range(reps):
         order = modes[:]
@@ -299,7 +291,7 @@ def real_loop(ticks: int, reps: int, tmp: Path) -> None:
     for pub in pubs.values():
         pub.close()
     print(f"\n0. the real loop: procedures.track on twin:// ({cfg.controller.type}, {rate} Hz, {ticks} ticks x {reps}"
-          f" reps, shuffled; load {load0:.2f} -> {os.getloadavg()[0]:.2f}, steal {_steal_pct(st0, _cpu_times()):.0f} %)")
+          f" reps, shuffled; load {load0:.2f} -> {os.getloadavg()[0]:.2f}, steal {_steal_pct(st0, machine_cpu_jiffies()):.0f} %)")
     print("   µs per tick between the first and last hook call: wall median; CPU of the loop's thread, median and")
     print("   best, and their overheads (paired median; best against best off)")
     print(f"   {'mode':<8}{'wall':>8}{'CPU':>8}{'best':>8}{'paired':>9}{'best+':>8}{'lost':>6}")

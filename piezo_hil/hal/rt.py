@@ -27,7 +27,7 @@ import gc
 import os
 from dataclasses import dataclass, field
 
-__all__ = ["RealtimeSettings", "apply_realtime", "set_timer_slack_ns"]
+__all__ = ["RealtimeSettings", "apply_realtime", "machine_cpu_jiffies", "set_timer_slack_ns"]
 
 _PR_SET_TIMERSLACK = 29
 
@@ -87,3 +87,14 @@ def apply_realtime(*, cpu: int | None = None, fifo_priority: int | None = None, 
         gc.disable()
         out.applied.append("gc frozen and off")
     return out
+
+
+def machine_cpu_jiffies() -> list[int]:
+    """The machine's CPU time counters from /proc/stat (user nice system idle iowait irq softirq
+    steal, in jiffies); zeros where there is no /proc. Two readings bracket a run: the share of
+    "steal" between them is the time the hypervisor took from this guest."""
+    try:
+        with open("/proc/stat") as f:
+            return [int(x) for x in f.readline().split()[1:9]]
+    except (OSError, ValueError):
+        return [0] * 8
