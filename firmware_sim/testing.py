@@ -10,7 +10,8 @@
 
 The server runs in its own process (as on a bench, where the bridge is another machine), its
 stderr goes to a log file (``srv.log()`` reads it), and leaving the ``with`` block always ends
-it: SIGTERM, then SIGKILL after a grace period.
+it: SIGTERM, then SIGKILL after a grace period. ``serve_in_thread`` runs a server loop in a thread
+of this process instead, for tests that watch which device calls it makes.
 """
 
 from __future__ import annotations
